@@ -36,7 +36,7 @@ from typing import Callable
 
 import can
 
-from bridge.core import (
+from rowpilot.bridge.core import (
     Backoff,
     BusCondition,
     Decision,
@@ -51,15 +51,15 @@ from bridge.core import (
     override_reason,
     steer_status_from_ecu,
 )
-from bridge.realtime import apply_realtime_priority, sleep_until
-from protocol import messages as m
-from protocol.errors import CanCodecError, MessageDecodeError
-from protocol.keys import Signal
-from protocol.steering_can import ECU_TIMEOUT_S, ECU_TO_HOST_ID, HOST_TO_ECU_ID, EcuStatus, counter_step, decode_ecu_status
-from services.runtime.bus import Inbox, Overflow, Sample
-from services.runtime.config import CanConfig, VehicleConfig
-from services.runtime.errors import ConfigError, DeviceError
-from services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
+from rowpilot.bridge.realtime import apply_realtime_priority, sleep_until
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.errors import CanCodecError, MessageDecodeError
+from rowpilot.protocol.keys import Signal
+from rowpilot.protocol.steering_can import ECU_TIMEOUT_S, ECU_TO_HOST_ID, HOST_TO_ECU_ID, EcuStatus, counter_step, decode_ecu_status
+from rowpilot.services.runtime.bus import Inbox, Overflow, Sample
+from rowpilot.services.runtime.config import CanConfig, VehicleConfig
+from rowpilot.services.runtime.errors import ConfigError, DeviceError
+from rowpilot.services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
 
 log = logging.getLogger(__name__)
 

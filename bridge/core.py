@@ -36,8 +36,8 @@ import math
 from dataclasses import dataclass
 from typing import Final
 
-from protocol.messages import Mode, SteerCommand, SteerStatus, SupervisorMode, ValveDirection, VehicleKind
-from protocol.steering_can import (
+from rowpilot.protocol.messages import Mode, SteerCommand, SteerStatus, SupervisorMode, ValveDirection, VehicleKind
+from rowpilot.protocol.steering_can import (
     ANGLE_MAX_DEG,
     ANGLE_MIN_DEG,
     RATE_CODE_MIN,
@@ -49,7 +49,7 @@ from protocol.steering_can import (
     fault_names,
     radps_to_rate_code,
 )
-from protocol.steering_serial import (
+from rowpilot.protocol.steering_serial import (
     ControllerFault,
     ControllerMode,
     ControllerStatus,
@@ -58,7 +58,7 @@ from protocol.steering_serial import (
     ValveSide,
     heading_change_from_angle_deg,
 )
-from services.bench.stats import percentile
+from rowpilot.bench.stats import percentile
 
 __all__ = [
     "GRANT_MAX_AGE_S",

@@ -28,7 +28,7 @@ import dataclasses
 import logging
 from typing import Callable
 
-from bridge.core import (
+from rowpilot.bridge.core import (
     Decision,
     GateParams,
     PeriodMeter,
@@ -39,16 +39,16 @@ from bridge.core import (
     serial_message,
     steer_status_from_controller,
 )
-from bridge.realtime import apply_realtime_priority, sleep_until
-from protocol import messages as m
-from protocol.errors import MessageDecodeError
-from protocol.keys import Signal
-from protocol.steering_serial import COMMS_TIMEOUT_S, ControllerStatus, SerialFramer, encode_frame
-from services.runtime.bus import Inbox, Overflow, Sample
-from services.runtime.config import VehicleConfig
-from services.runtime.errors import ConfigError, DeviceError
-from services.runtime.serial_link import SerialLink, SerialSettings
-from services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
+from rowpilot.bridge.realtime import apply_realtime_priority, sleep_until
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.errors import MessageDecodeError
+from rowpilot.protocol.keys import Signal
+from rowpilot.protocol.steering_serial import COMMS_TIMEOUT_S, ControllerStatus, SerialFramer, encode_frame
+from rowpilot.services.runtime.bus import Inbox, Overflow, Sample
+from rowpilot.services.runtime.config import VehicleConfig
+from rowpilot.services.runtime.errors import ConfigError, DeviceError
+from rowpilot.services.runtime.serial_link import SerialLink, SerialSettings
+from rowpilot.services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
 
 log = logging.getLogger(__name__)
 

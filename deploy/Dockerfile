@@ -22,8 +22,9 @@ RUN groupadd --system --gid 10001 rowpilot \
 
 WORKDIR /opt/rowpilot
 
-# The packages rowpilot installs (pyproject.toml: protocol, services, bridge, sim).
+# The folders mapped into the rowpilot package (pyproject.toml [tool.setuptools]).
 COPY pyproject.toml README.md ./
+COPY rowpilot ./rowpilot
 COPY protocol ./protocol
 COPY services ./services
 COPY bridge ./bridge

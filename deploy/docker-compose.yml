@@ -26,7 +26,7 @@
 #
 # Health: each service is healthy while its liveliness token
 # rowpilot/<vehicle>/health/<service> is present and it still publishes its
-# diagnostics (python -m services.health --require-diag).
+# diagnostics (python -m rowpilot.services.health --require-diag).
 #
 # CI validates this file with `docker-compose config` and runs every service's
 # command and healthcheck as a local process (tests/test_deploy.py).
@@ -68,7 +68,7 @@ services:
     healthcheck:
       <<: *health
       test: >-
-        python -m services.health --service router
+        python -m rowpilot.services.health --service router
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
         --zenoh-config /etc/rowpilot/zenoh/service-client.json5
         --connect tcp/127.0.0.1:7447 --timeout 5 --require-diag
@@ -88,7 +88,7 @@ services:
     healthcheck:
       <<: *health
       test: >-
-        python -m services.health --service sim
+        python -m rowpilot.services.health --service sim
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
         --zenoh-config /etc/rowpilot/zenoh/service-client.json5
         --connect tcp/router:7447 --timeout 5 --require-diag
@@ -108,7 +108,7 @@ services:
     healthcheck:
       <<: *health
       test: >-
-        python -m services.health --service gnss
+        python -m rowpilot.services.health --service gnss
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
         --zenoh-config /etc/rowpilot/zenoh/service-client.json5
         --connect tcp/router:7447 --timeout 5 --require-diag
@@ -128,7 +128,7 @@ services:
     healthcheck:
       <<: *health
       test: >-
-        python -m services.health --service compass
+        python -m rowpilot.services.health --service compass
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
         --zenoh-config /etc/rowpilot/zenoh/service-client.json5
         --connect tcp/router:7447 --timeout 5 --require-diag
@@ -148,7 +148,7 @@ services:
     healthcheck:
       <<: *health
       test: >-
-        python -m services.health --service navigator
+        python -m rowpilot.services.health --service navigator
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
         --zenoh-config /etc/rowpilot/zenoh/service-client.json5
         --connect tcp/router:7447 --timeout 5 --require-diag
@@ -164,7 +164,7 @@ services:
     healthcheck:
       <<: *health
       test: >-
-        python -m services.health --service steering
+        python -m rowpilot.services.health --service steering
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
         --zenoh-config /etc/rowpilot/zenoh/service-client.json5
         --connect tcp/router:7447 --timeout 5 --require-diag
@@ -185,7 +185,7 @@ services:
     healthcheck:
       <<: *health
       test: >-
-        python -m services.health --service bridge-serial
+        python -m rowpilot.services.health --service bridge-serial
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
         --zenoh-config /etc/rowpilot/zenoh/service-client.json5
         --connect tcp/router:7447 --timeout 5 --require-diag
@@ -207,7 +207,7 @@ services:
     healthcheck:
       <<: *health
       test: >-
-        python -m services.health --service bridge-can
+        python -m rowpilot.services.health --service bridge-can
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
         --zenoh-config /etc/rowpilot/zenoh/service-client.json5
         --connect tcp/router:7447 --timeout 5 --require-diag
@@ -226,7 +226,7 @@ services:
     healthcheck:
       <<: *health
       test: >-
-        python -m services.health --service supervisor
+        python -m rowpilot.services.health --service supervisor
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
         --zenoh-config /etc/rowpilot/zenoh/service-client.json5
         --connect tcp/router:7447 --timeout 5 --require-diag

@@ -33,7 +33,7 @@ from enum import Enum, IntEnum
 from types import MappingProxyType
 from typing import ClassVar, Final, Mapping, Self, TypeAlias, Union
 
-from protocol.errors import CompassFrameError
+from rowpilot.protocol.errors import CompassFrameError
 
 # --------------------------------------------------------------------------- #
 # Datagram constants (TCM manual DOC#1014688 r06 section 7.1, Figure 7-1)

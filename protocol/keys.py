@@ -11,7 +11,7 @@ import enum
 import re
 from dataclasses import dataclass
 
-from protocol.errors import InvalidKeyError
+from rowpilot.protocol.errors import InvalidKeyError
 
 ROOT = "rowpilot"
 

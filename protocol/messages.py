@@ -19,8 +19,8 @@ from typing import Annotated, Any, Final, TypeVar
 
 import msgspec
 
-from protocol.errors import MessageDecodeError
-from protocol.keys import Signal
+from rowpilot.protocol.errors import MessageDecodeError
+from rowpilot.protocol.keys import Signal
 
 # -- constrained scalar types ------------------------------------------------------
 

@@ -46,8 +46,8 @@ from pynmeagps.exceptions import (
 from pynmeagps.nmeatypes_core import CH, DE, DT, GET, IN, LA, LAD, LN, LND, ST, TM, VALNONE
 from pynmeagps.nmeatypes_get import NMEA_PAYLOADS_GET
 
-from protocol.errors import NmeaError
-from protocol.messages import GgaFixQuality
+from rowpilot.protocol.errors import NmeaError
+from rowpilot.protocol.messages import GgaFixQuality
 
 # --------------------------------------------------------------------------- #
 # Units and limits

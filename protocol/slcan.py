@@ -34,7 +34,7 @@ import enum
 from dataclasses import dataclass, field
 from typing import Final
 
-from protocol.errors import CanCodecError
+from rowpilot.protocol.errors import CanCodecError
 
 # -- protocol constants (Lawicel CAN232 manual; python-can slcan.py) --------------------
 

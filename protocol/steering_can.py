@@ -36,7 +36,7 @@ import pathlib
 from dataclasses import dataclass
 from typing import Final
 
-from protocol.errors import CanCodecError
+from rowpilot.protocol.errors import CanCodecError
 
 # -- bus parameters (spec "CAN protocol") -----------------------------------------------
 

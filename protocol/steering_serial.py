@@ -40,7 +40,7 @@ import struct
 from dataclasses import dataclass
 from typing import Final, TypeAlias, TypeVar
 
-from protocol.errors import SerialFrameError
+from rowpilot.protocol.errors import SerialFrameError
 
 # -- framing constants ---------------------------------------------------------------
 

@@ -28,11 +28,11 @@ import sys
 import time
 from dataclasses import dataclass
 
-from protocol.errors import InvalidKeyError
-from protocol.keys import KeySpace, validate_chunk
-from services.runtime.bus import Inbox, LivelinessChange, Sample, ZenohBus
-from services.runtime.config import DEFAULT_ROUTER_ENDPOINT, ZenohMode, ZenohSettings, load_vehicle_config
-from services.runtime.errors import ConfigError, TransportError
+from rowpilot.protocol.errors import InvalidKeyError
+from rowpilot.protocol.keys import KeySpace, validate_chunk
+from rowpilot.services.runtime.bus import Inbox, LivelinessChange, Sample, ZenohBus
+from rowpilot.services.runtime.config import DEFAULT_ROUTER_ENDPOINT, ZenohMode, ZenohSettings, load_vehicle_config
+from rowpilot.services.runtime.errors import ConfigError, TransportError
 
 log = logging.getLogger("rowpilot.health")
 

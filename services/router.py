@@ -10,8 +10,8 @@ import argparse
 import asyncio
 import dataclasses
 
-from services.runtime.config import VehicleConfig, ZenohMode
-from services.runtime.service import ServiceContext, run_service
+from rowpilot.services.runtime.config import VehicleConfig, ZenohMode
+from rowpilot.services.runtime.service import ServiceContext, run_service
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

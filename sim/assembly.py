@@ -20,15 +20,15 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from protocol.geodesy import LocalFrame
-from protocol.messages import GgaFixQuality, SimTruth, VehicleKind
-from sim import tracked, wheeled
-from sim.ecu import EcuFirmware
-from sim.ecu_runner import EcuSimulation, WheeledEcuPlant, ecu_params_for
-from sim.compass_emulator import TcmEmulator, TcmEmulatorParams
-from sim.gnss_emulator import GnssEmulator, GnssEmulatorParams, TrueAntenna
-from sim.tracked_controller import TrackedControllerEmulator, TrackedControllerParams
-from sim.world import Terrain
+from rowpilot.protocol.geodesy import LocalFrame
+from rowpilot.protocol.messages import GgaFixQuality, SimTruth, VehicleKind
+from rowpilot.sim import tracked, wheeled
+from rowpilot.sim.ecu import EcuFirmware
+from rowpilot.sim.ecu_runner import EcuSimulation, WheeledEcuPlant, ecu_params_for
+from rowpilot.sim.compass_emulator import TcmEmulator, TcmEmulatorParams
+from rowpilot.sim.gnss_emulator import GnssEmulator, GnssEmulatorParams, TrueAntenna
+from rowpilot.sim.tracked_controller import TrackedControllerEmulator, TrackedControllerParams
+from rowpilot.sim.world import Terrain
 
 
 @dataclass(frozen=True)

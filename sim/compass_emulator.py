@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol import compass_tcm as tcm
+from rowpilot.protocol import compass_tcm as tcm
 
 
 @dataclass(frozen=True)

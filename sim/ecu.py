@@ -32,8 +32,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-from protocol.errors import CanCodecError
-from protocol.steering_can import (
+from rowpilot.protocol.errors import CanCodecError
+from rowpilot.protocol.steering_can import (
     ANGLE_MAX_DEG,
     ANGLE_MIN_DEG,
     BOARD_TEMP_MAX_C,

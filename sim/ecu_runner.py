@@ -27,9 +27,9 @@ from typing import Protocol
 
 import numpy as np
 
-from protocol.steering_can import ECU_TO_HOST_ID
-from sim import wheeled
-from sim.ecu import SAFE_OUTPUTS, EcuFirmware, EcuOutputs, EcuParams, EcuSensors
+from rowpilot.protocol.steering_can import ECU_TO_HOST_ID
+from rowpilot.sim import wheeled
+from rowpilot.sim.ecu import SAFE_OUTPUTS, EcuFirmware, EcuOutputs, EcuParams, EcuSensors
 
 __all__ = ["EcuPlant", "EcuSimulation", "RunnerStats", "Transmit", "WheeledEcuPlant", "ecu_params_for"]
 

@@ -22,9 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.geodesy import LocalFrame
-from protocol.messages import GgaFixQuality
-from protocol.nmea import KNOT_MPS, build_sentence
+from rowpilot.protocol.geodesy import LocalFrame
+from rowpilot.protocol.messages import GgaFixQuality
+from rowpilot.protocol.nmea import KNOT_MPS, build_sentence
 
 # RMS position error per solution type (m, horizontal / vertical). RTK fixed is
 # the spec's; float and autonomous figures are typical receiver specifications.

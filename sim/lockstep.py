@@ -58,17 +58,17 @@ from dataclasses import dataclass, field, replace
 import msgspec
 import numpy as np
 
-from bridge.core import Decision, can_frame_data, serial_message
-from protocol import steering_serial as rs
-from protocol.errors import CanCodecError
-from protocol.messages import GgaFixQuality, Mode, SteerCommand, SteerRequest, ValveDirection, VehicleKind
-from protocol.steering_can import HOST_TO_ECU_ID, EcuMode, HostCommand, decode_ecu_status, encode_host_command
-from services.navigator.controllers import VehicleModel, make_controller
-from services.navigator.core import NavFix, Navigator, NavigatorParams, RowStats, control_point_from_antenna
-from services.navigator.paths import Path, SegmentKind
-from services.navigator.plans import FieldPlan, PlanParams, Side, plan_field
-from services.runtime.config import VehicleConfig, default_vehicle_config
-from services.steering.core import (
+from rowpilot.bridge.core import Decision, can_frame_data, serial_message
+from rowpilot.protocol import steering_serial as rs
+from rowpilot.protocol.errors import CanCodecError
+from rowpilot.protocol.messages import GgaFixQuality, Mode, SteerCommand, SteerRequest, ValveDirection, VehicleKind
+from rowpilot.protocol.steering_can import HOST_TO_ECU_ID, EcuMode, HostCommand, decode_ecu_status, encode_host_command
+from rowpilot.services.navigator.controllers import VehicleModel, make_controller
+from rowpilot.services.navigator.core import NavFix, Navigator, NavigatorParams, RowStats, control_point_from_antenna
+from rowpilot.services.navigator.paths import Path, SegmentKind
+from rowpilot.services.navigator.plans import FieldPlan, PlanParams, Side, plan_field
+from rowpilot.services.runtime.config import VehicleConfig, default_vehicle_config
+from rowpilot.services.steering.core import (
     ActuatorMonitor,
     TrackedSteering,
     heading_pid_params_from_config,
@@ -77,15 +77,15 @@ from services.steering.core import (
     tracked_params_from_config,
     wheeled_params_from_config,
 )
-from services.steering.heading_pid import wrap_deg
-from sim import tracked, wheeled
-from sim.assembly import SimSettings, antenna_position
-from sim.compass_emulator import TcmEmulatorParams
-from sim.ecu import EcuFirmware, EcuParams
-from sim.ecu_runner import EcuSimulation, WheeledEcuPlant, ecu_params_for
-from sim.gnss_emulator import GnssEmulatorParams
-from sim.tracked_controller import TrackedControllerEmulator, TrackedControllerParams
-from sim.world import Terrain
+from rowpilot.services.steering.heading_pid import wrap_deg
+from rowpilot.sim import tracked, wheeled
+from rowpilot.sim.assembly import SimSettings, antenna_position
+from rowpilot.sim.compass_emulator import TcmEmulatorParams
+from rowpilot.sim.ecu import EcuFirmware, EcuParams
+from rowpilot.sim.ecu_runner import EcuSimulation, WheeledEcuPlant, ecu_params_for
+from rowpilot.sim.gnss_emulator import GnssEmulatorParams
+from rowpilot.sim.tracked_controller import TrackedControllerEmulator, TrackedControllerParams
+from rowpilot.sim.world import Terrain
 
 __all__ = [
     "CompassModel",

@@ -24,16 +24,16 @@ from pathlib import Path
 
 import msgspec
 
-from protocol import messages as m
-from protocol.errors import MessageDecodeError
-from protocol.keys import Signal
-from protocol.messages import VehicleKind
-from services.runtime.bus import Overflow
-from services.runtime.config import VehicleConfig
-from services.runtime.errors import ConfigError
-from services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
-from sim.assembly import SimSettings, TrackedAssembly
-from sim.ptys import PtyPort
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.errors import MessageDecodeError
+from rowpilot.protocol.keys import Signal
+from rowpilot.protocol.messages import VehicleKind
+from rowpilot.services.runtime.bus import Overflow
+from rowpilot.services.runtime.config import VehicleConfig
+from rowpilot.services.runtime.errors import ConfigError
+from rowpilot.services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
+from rowpilot.sim.assembly import SimSettings, TrackedAssembly
+from rowpilot.sim.ptys import PtyPort
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         log.error("%s", err)
         return EXIT_CONFIG
     if settings.kind is VehicleKind.WHEELED:
-        from sim.wheeled_realtime import run_wheeled
+        from rowpilot.sim.wheeled_realtime import run_wheeled
 
         return run_service("sim", args, lambda ctx: run_wheeled(ctx, settings, args.device_dir), config=cfg)
     return run_service("sim", args, lambda ctx: run_tracked(ctx, settings, args.device_dir), config=cfg)

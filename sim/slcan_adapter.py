@@ -35,7 +35,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
-from protocol.slcan import (
+from rowpilot.protocol.slcan import (
     AdapterIdentity,
     CanFrame,
     Command,

@@ -30,8 +30,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from sim.pneumatics import PneumaticParams, PneumaticState, ValveDirection, step_pneumatics
-from sim.world import arc_pose_step, heading_deg_from_yaw_rad, yaw_rad_from_heading_deg
+from rowpilot.sim.pneumatics import PneumaticParams, PneumaticState, ValveDirection, step_pneumatics
+from rowpilot.sim.world import arc_pose_step, heading_deg_from_yaw_rad, yaw_rad_from_heading_deg
 
 __all__ = [
     "KMH_PER_MPS",

@@ -18,9 +18,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from protocol import steering_serial as rs
-from protocol.messages import ValveDirection
-from services.steering.heading_pid import HeadingPid, HeadingPidParams, wrap_heading_deg
+from rowpilot.protocol import steering_serial as rs
+from rowpilot.protocol.messages import ValveDirection
+from rowpilot.services.steering.heading_pid import HeadingPid, HeadingPidParams, wrap_heading_deg
 
 
 @dataclass(frozen=True)

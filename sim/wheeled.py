@@ -45,9 +45,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from services.steering.ackermann import right_wheel_from_bicycle
-from sim.dcmotor import DCMotorParams, armature_update, coulomb_velocity_update
-from sim.world import arc_pose_step, heading_deg_from_yaw_rad, yaw_rad_from_heading_deg
+from rowpilot.services.steering.ackermann import right_wheel_from_bicycle
+from rowpilot.sim.dcmotor import DCMotorParams, armature_update, coulomb_velocity_update
+from rowpilot.sim.world import arc_pose_step, heading_deg_from_yaw_rad, yaw_rad_from_heading_deg
 
 __all__ = [
     "BatteryParams",

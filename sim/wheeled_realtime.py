@@ -9,11 +9,11 @@ import logging
 import os
 from pathlib import Path
 
-from services.runtime.service import ServiceContext
-from sim.assembly import SimSettings, WheeledAssembly
-from sim.main import MAX_CATCH_UP_S, announce, apply_controls, gnss_loop, publish_periodic
-from sim.ptys import PtyPort
-from sim.slcan_adapter import SlcanPtyAdapter
+from rowpilot.services.runtime.service import ServiceContext
+from rowpilot.sim.assembly import SimSettings, WheeledAssembly
+from rowpilot.sim.main import MAX_CATCH_UP_S, announce, apply_controls, gnss_loop, publish_periodic
+from rowpilot.sim.ptys import PtyPort
+from rowpilot.sim.slcan_adapter import SlcanPtyAdapter
 
 log = logging.getLogger(__name__)
 

@@ -62,7 +62,7 @@ class ProcessGroup:
         return proc
 
     def rowpilot(self, *args: str, **kw) -> subprocess.Popen:
-        return self.start([sys.executable, "-m", "services", *args], **kw)
+        return self.start([sys.executable, "-m", "rowpilot", *args], **kw)
 
     def cleanup(self) -> None:
         for proc in self.procs:

@@ -31,8 +31,8 @@ import pytest
 import zenoh
 
 from conftest import REPO, free_port
-from protocol import messages as m
-from protocol.keys import KeySpace, Signal
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import KeySpace, Signal
 from support.certs import CertSet, make_test_certs
 from support.examples import EXAMPLES
 

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.steering.ackermann import (
+from rowpilot.services.steering.ackermann import (
     bicycle_from_right_wheel,
     left_wheel_from_bicycle,
     right_wheel_from_bicycle,

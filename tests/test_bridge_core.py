@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge.core import (
+from rowpilot.bridge.core import (
     GRANT_MAX_AGE_S,
     MANUAL_HOST_COMMAND,
     MANUAL_VALVE_COMMAND,
@@ -32,8 +32,8 @@ from bridge.core import (
     steer_status_from_controller,
     steer_status_from_ecu,
 )
-from protocol.messages import Mode, SteerCommand, SupervisorMode, ValveDirection, VehicleKind
-from protocol.steering_can import (
+from rowpilot.protocol.messages import Mode, SteerCommand, SupervisorMode, ValveDirection, VehicleKind
+from rowpilot.protocol.steering_can import (
     EcuFault,
     EcuMode,
     EcuStatus,
@@ -42,7 +42,7 @@ from protocol.steering_can import (
     encode_host_command,
     radps_to_rate_code,
 )
-from protocol.steering_serial import (
+from rowpilot.protocol.steering_serial import (
     ControllerFault,
     ControllerMode,
     ControllerStatus,

@@ -4,9 +4,9 @@ import asyncio
 
 import pytest
 
-from protocol import messages as m
-from protocol.keys import KeySpace, Signal
-from services.runtime.bus import FakeBus, Inbox, Overflow
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.services.runtime.bus import FakeBus, Inbox, Overflow
 from support.examples import EXAMPLES
 
 KEYS = KeySpace("t1")

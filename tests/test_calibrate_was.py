@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from services.steering.ackermann import bicycle_from_right_wheel
-from services.steering.calibrate import Sample, calibrate
-from services.steering.core import WasCalibrationError
-from sim.wheeled import bicycle_pose_step
+from rowpilot.services.steering.ackermann import bicycle_from_right_wheel
+from rowpilot.services.steering.calibrate import Sample, calibrate
+from rowpilot.services.steering.core import WasCalibrationError
+from rowpilot.sim.wheeled import bicycle_pose_step
 
 L, B = 2.8, 1.6
 TRUE_OFFSET, TRUE_GAIN = 1.2, 1.04  # true = gain * sensor + offset

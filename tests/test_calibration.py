@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 
-from sim.lockstep import LockstepSettings, heading_step_summary, orchard_plan, run_lockstep, wheel_step_summary
+from rowpilot.sim.lockstep import LockstepSettings, heading_step_summary, orchard_plan, run_lockstep, wheel_step_summary
 
 
 def test_tracked_heading_step_matches_the_paper():

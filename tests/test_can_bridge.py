@@ -25,10 +25,10 @@ from typing import Callable
 import can
 import pytest
 
-from bridge import can_bridge
-from protocol import messages as m
-from protocol.keys import KeySpace, Signal
-from protocol.steering_can import (
+from rowpilot.bridge import can_bridge
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.protocol.steering_can import (
     ECU_TO_HOST_ID,
     HOST_TO_ECU_ID,
     EcuFault,
@@ -41,13 +41,13 @@ from protocol.steering_can import (
     encode_host_command,
     radps_to_rate_code,
 )
-from services.runtime.bus import FakeBus, ZenohBus
-from services.runtime.config import VehicleConfig, ZenohSettings, default_vehicle_config
-from services.runtime.errors import ConfigError
-from services.runtime.service import serve
-from sim.ecu import EcuFirmware, EcuOutputs, EcuParams, EcuSensors, hall_voltage_for_angle
-from sim.ecu_runner import EcuSimulation
-from sim.slcan_adapter import SlcanPtyAdapter
+from rowpilot.services.runtime.bus import FakeBus, ZenohBus
+from rowpilot.services.runtime.config import VehicleConfig, ZenohSettings, default_vehicle_config
+from rowpilot.services.runtime.errors import ConfigError
+from rowpilot.services.runtime.service import serve
+from rowpilot.sim.ecu import EcuFirmware, EcuOutputs, EcuParams, EcuSensors, hall_voltage_for_angle
+from rowpilot.sim.ecu_runner import EcuSimulation
+from rowpilot.sim.slcan_adapter import SlcanPtyAdapter
 
 VEHICLE = "cantest"
 KEYS = KeySpace(VEHICLE)

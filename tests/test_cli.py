@@ -3,14 +3,14 @@ import sys
 
 import pytest
 
-from services.cli import COMMANDS, build_parser, main
+from rowpilot.cli import COMMANDS, build_parser, main
 
 REQUIRED = {"gnss", "compass", "navigator", "steering", "bridge-can", "bridge-serial", "supervisor",
             "router", "sim", "record", "monitor", "bench", "demo", "up"}
 
 
 def test_help_lists_every_subcommand():
-    out = subprocess.run([sys.executable, "-m", "services", "--help"], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-m", "rowpilot", "--help"], capture_output=True, text=True,
                          check=True).stdout
     for name in REQUIRED:
         assert name in out
@@ -34,9 +34,9 @@ def test_common_options_parse_and_repeat():
 
 
 def test_unbuilt_command_says_so_and_fails(capsys, monkeypatch):
-    import services.cli as cli
+    import rowpilot.cli as cli
 
-    fake = cli.Command("gnss", "services.does_not_exist", "x", 99)
+    fake = cli.Command("gnss", "rowpilot.services.does_not_exist", "x", 99)
     monkeypatch.setattr(cli, "COMMANDS", (fake,))
     assert cli.main(["gnss"]) == cli.EXIT_NOT_BUILT
     assert "not built yet" in capsys.readouterr().err
@@ -45,7 +45,7 @@ def test_unbuilt_command_says_so_and_fails(capsys, monkeypatch):
 def test_bad_config_exits_2(tmp_path):
     bad = tmp_path / "v.toml"
     bad.write_text('[vehicle]\nid = "x"\nkind = "boat"\n')
-    proc = subprocess.run([sys.executable, "-m", "services", "router", "--config", str(bad)],
+    proc = subprocess.run([sys.executable, "-m", "rowpilot", "router", "--config", str(bad)],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert "vehicle.kind" in proc.stderr

@@ -9,15 +9,15 @@ import time
 import numpy as np
 import pytest
 
-from protocol import compass_tcm as tcm
-from protocol import messages as m
-from protocol.keys import KeySpace, Signal
-from protocol.nmea import HdgMessage, HdtMessage
-from services.compass.core import (AttitudeParams, StartupState, TcmStartup, attitude_from_nmea,
+from rowpilot.protocol import compass_tcm as tcm
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.protocol.nmea import HdgMessage, HdtMessage
+from rowpilot.services.compass.core import (AttitudeParams, StartupState, TcmStartup, attitude_from_nmea,
                                    attitude_from_tcm)
-from services.runtime.bus import ZenohBus
-from services.runtime.config import ZenohSettings
-from sim.compass_emulator import TcmEmulator, TcmEmulatorParams
+from rowpilot.services.runtime.bus import ZenohBus
+from rowpilot.services.runtime.config import ZenohSettings
+from rowpilot.sim.compass_emulator import TcmEmulator, TcmEmulatorParams
 from support.pty_device import PtyDevice
 
 

@@ -15,7 +15,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from protocol.compass_tcm import (
+from rowpilot.protocol.compass_tcm import (
     CONFIG_FORMATS,
     CONTINUOUS_20HZ,
     DEFAULT_COMPONENTS,
@@ -59,7 +59,7 @@ from protocol.compass_tcm import (
     encode_raw_frame,
     expected_reply,
 )
-from protocol.errors import CompassFrameError, ProtocolError
+from rowpilot.protocol.errors import CompassFrameError, ProtocolError
 
 # --------------------------------------------------------------------------- #
 # Known vectors from PNI's manuals

@@ -3,10 +3,10 @@ from pathlib import Path
 
 import pytest
 
-from protocol.messages import VehicleKind
-from services.runtime.config import (CompassProtocol, VehicleConfig, ZenohMode, default_vehicle_config,
+from rowpilot.protocol.messages import VehicleKind
+from rowpilot.services.runtime.config import (CompassProtocol, VehicleConfig, ZenohMode, default_vehicle_config,
                                      load_vehicle_config, vehicle_config_from_dict)
-from services.runtime.errors import ConfigError
+from rowpilot.services.runtime.errors import ConfigError
 
 VEHICLES = sorted((Path(__file__).resolve().parents[1] / "deploy" / "vehicles").glob("*.toml"))
 

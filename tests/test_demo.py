@@ -38,7 +38,7 @@ def demo_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("demo")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp / "demo"
-    proc = subprocess.Popen([sys.executable, "-m", "services", "demo", "--plain", "--out", str(out),
+    proc = subprocess.Popen([sys.executable, "-m", "rowpilot", "demo", "--plain", "--out", str(out),
                              "--listen", endpoint, "--rows", "2", "--row-length-m", "10"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     snapshot = None
@@ -46,7 +46,7 @@ def demo_run(tmp_path_factory):
         # The laptop: poll the vehicle until it is seen in auto (each try is a new process).
         deadline = time.monotonic() + 150
         while time.monotonic() < deadline and proc.poll() is None:
-            mon = subprocess.run([sys.executable, "-m", "services", "monitor", "--once", "--json", "--vehicle",
+            mon = subprocess.run([sys.executable, "-m", "rowpilot", "monitor", "--once", "--json", "--vehicle",
                                   VEHICLE, "--connect", endpoint, "--timeout", "5"],
                                  capture_output=True, text=True, timeout=60)
             if mon.returncode == 0:
@@ -97,9 +97,9 @@ def test_recorded_demo_replays_into_the_same_report(demo_run, router_endpoint, p
     # the recorder is ready once its own diagnostics appear in its file's channel list... wait on its token
     import asyncio
 
-    from protocol.keys import KeySpace
-    from services.runtime.bus import ZenohBus
-    from services.runtime.config import ZenohSettings
+    from rowpilot.protocol.keys import KeySpace
+    from rowpilot.services.runtime.bus import ZenohBus
+    from rowpilot.services.runtime.config import ZenohSettings
 
     async def wait_recorder():
         bus = await ZenohBus.connect(ZenohSettings(connect=(router_endpoint,)))
@@ -114,7 +114,7 @@ def test_recorded_demo_replays_into_the_same_report(demo_run, router_endpoint, p
             bus.close()
 
     asyncio.run(wait_recorder())
-    replay = subprocess.run([sys.executable, "-m", "services", "replay", str(demo_run["out"] / "demo.mcap"),
+    replay = subprocess.run([sys.executable, "-m", "rowpilot", "replay", str(demo_run["out"] / "demo.mcap"),
                              "--speed", "0", "--remap-vehicle", "replayed", "--connect", router_endpoint],
                             capture_output=True, text=True, timeout=120)
     assert replay.returncode == 0, replay.stderr[-2000:]
@@ -123,7 +123,7 @@ def test_recorded_demo_replays_into_the_same_report(demo_run, router_endpoint, p
     sent = int(re.search(r"replayed (\d+) samples", replay.stderr).group(1))
 
     async def wait_recorded():
-        from protocol import messages as m
+        from rowpilot.protocol import messages as m
 
         bus = await ZenohBus.connect(ZenohSettings(connect=(router_endpoint,)))
         try:
@@ -138,7 +138,7 @@ def test_recorded_demo_replays_into_the_same_report(demo_run, router_endpoint, p
     rec.terminate()
     assert rec.wait(timeout=30) == 0
     out = tmp_path / "report"
-    rep = subprocess.run([sys.executable, "-m", "services", "report", str(again), "--out", str(out)],
+    rep = subprocess.run([sys.executable, "-m", "rowpilot", "report", str(again), "--out", str(out)],
                          capture_output=True, text=True, timeout=120)
     assert rep.returncode == 0, rep.stderr[-2000:]
     replayed = json.loads((out / "report.json").read_text())

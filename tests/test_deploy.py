@@ -33,13 +33,13 @@ import pytest
 import zenoh
 
 from conftest import REPO, free_port, zenoh_config
-from protocol.keys import KeySpace, Signal
-from protocol.messages import VehicleKind
-from services import health
-from services.cli import COMMANDS, Command, build_parser
-from services.demo.scenario import DemoScenario
-from services.navigator.mission import save_mission
-from services.runtime.config import ZenohSettings, load_vehicle_config
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.protocol.messages import VehicleKind
+from rowpilot.services import health
+from rowpilot.cli import COMMANDS, Command, build_parser
+from rowpilot.demo.scenario import DemoScenario
+from rowpilot.services.navigator.mission import save_mission
+from rowpilot.services.runtime.config import ZenohSettings, load_vehicle_config
 
 DEPLOY = REPO / "deploy"
 COMPOSE_FILE = DEPLOY / "docker-compose.yml"
@@ -210,7 +210,7 @@ def test_every_compose_command_and_healthcheck_parses(compose):
     for name, svc in compose["services"].items():
         args = parse_rowpilot(command_argv(svc["command"]), built(name))
         check = healthcheck_argv(svc["healthcheck"]["test"])
-        assert check[:3] == ["python", "-m", "services.health"], check
+        assert check[:3] == ["python", "-m", "rowpilot.services.health"], check
         hargs = health.build_parser().parse_args(check[3:])
         assert hargs.service == name
         # The check logs in as a vehicle service, for the same vehicle.
@@ -328,7 +328,7 @@ def test_compose_services_run_as_local_processes(compose, compose_tractor, proce
         env = dict(os.environ, **{k: str(v) for k, v in (svc.get("environment") or {}).items()})
         argv = loc.argv(command_argv(svc["command"]))
         with open(tmp_path / f"{name}.log", "w") as log:
-            proc = processes.start([sys.executable, "-m", "services", *argv[1:]], env=env, cwd=REPO,
+            proc = processes.start([sys.executable, "-m", "rowpilot", *argv[1:]], env=env, cwd=REPO,
                                    stdout=subprocess.DEVNULL, stderr=log)
         check = loc.argv(healthcheck_argv(svc["healthcheck"]["test"]))
         running[name] = (proc, [sys.executable, *check[1:]], env)
@@ -456,7 +456,7 @@ def test_systemd_services_restart_and_parse():
     assert rargs.listen == router_doc["listen"]["endpoints"]
     check = unit_file(SYSTEMD / "rowpilot-health@.service")["Service"]["ExecStart"][0]
     hargv = shlex.split(check.replace("%i", "gnss"))
-    assert hargv[1:3] == ["-m", "services.health"]
+    assert hargv[1:3] == ["-m", "rowpilot.services.health"]
     hargs = health.build_parser().parse_args(hargv[3:])
     assert (hargs.service, hargs.require_diag) == ("gnss", True)
 

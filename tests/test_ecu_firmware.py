@@ -17,7 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.steering_can import (
+from rowpilot.protocol.steering_can import (
     ECU_TIMEOUT_S,
     HOST_TO_ECU_ID,
     EcuFault,
@@ -30,7 +30,7 @@ from protocol.steering_can import (
     radps_to_rate_code,
     rate_code_to_radps,
 )
-from sim.ecu import (
+from rowpilot.sim.ecu import (
     SAFE_OUTPUTS,
     EcuFirmware,
     EcuOutputs,
@@ -519,8 +519,8 @@ def test_status_saturates_readings_into_the_frame():
 
 
 def test_with_the_wheeled_plant_a_step_ramps_and_settles_and_override_trips():
-    from sim import wheeled
-    from sim.ecu_runner import EcuSimulation, WheeledEcuPlant, ecu_params_for
+    from rowpilot.sim import wheeled
+    from rowpilot.sim.ecu_runner import EcuSimulation, WheeledEcuPlant, ecu_params_for
 
     params = wheeled.WheeledParams()
     plant = WheeledEcuPlant(params, np.random.default_rng(7))

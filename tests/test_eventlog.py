@@ -21,10 +21,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from protocol.messages import Mode, SupervisorEvent, decode, encode
-from services.runtime.errors import ServiceError
-from services.supervisor.core import EventKind, LastRun
-from services.supervisor.eventlog import EventLog, EventLogError, TailReport, read_tail
+from rowpilot.protocol.messages import Mode, SupervisorEvent, decode, encode
+from rowpilot.services.runtime.errors import ServiceError
+from rowpilot.services.supervisor.core import EventKind, LastRun
+from rowpilot.services.supervisor.eventlog import EventLog, EventLogError, TailReport, read_tail
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -289,8 +289,8 @@ def test_append_after_close_raises(tmp_path: Path) -> None:
 # large, so that a write takes long enough to be cut by a kill.
 CHILD = """
 import os, sys
-from protocol.messages import SupervisorEvent
-from services.supervisor.eventlog import EventLog
+from rowpilot.protocol.messages import SupervisorEvent
+from rowpilot.services.supervisor.eventlog import EventLog
 path, first, big_every, big_bytes = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
 log = EventLog(path, max_bytes=1 << 40, backups=1)
 i = first

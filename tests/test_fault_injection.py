@@ -1,10 +1,10 @@
 """Fault injection on the whole wheeled vehicle (issue 7 part 4).
 
 Real processes over Zenoh on loopback: a router (this process), the simulator
-with a tap on its CAN bus (tests/support/ecu_harness.py: the ECU emulator behind
+with a tap on its CAN bus (sim/bus_tap.py: the ECU emulator behind
 slcan on a pty), ``gnss``, ``compass``, ``navigator`` on one long row,
 ``steering``, ``bridge-can`` and ``supervisor``, started once for the module
-(:class:`services.bench.safety.VehicleRig`, shared with ``rowpilot bench
+(:class:`rowpilot.bench.safety.VehicleRig`, shared with ``rowpilot bench
 safety``). Every test engages through ``supervisor/engage`` as an operator does,
 sees auto frames on the bus, injects one fault and times it to the first manual
 frame (0x005 Data[0] != 2) read off the bus, then checks that no frame with
@@ -23,11 +23,11 @@ import time
 import pytest
 import pytest_asyncio
 
-from protocol import messages as m
-from protocol.errors import MessageDecodeError
-from protocol.keys import Signal
-from protocol.messages import Mode
-from services.bench.safety import RigSettings, Trip, VehicleRig
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.errors import MessageDecodeError
+from rowpilot.protocol.keys import Signal
+from rowpilot.protocol.messages import Mode
+from rowpilot.bench.safety import RigSettings, Trip, VehicleRig
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(300)]
 

@@ -16,7 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.geodesy import (
+from rowpilot.protocol.geodesy import (
     WGS84_A_M,
     WGS84_B_M,
     WGS84_F,

@@ -10,15 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol import messages as m
-from protocol.geodesy import LocalFrame
-from protocol.keys import KeySpace, Signal
-from protocol.messages import GgaFixQuality
-from protocol.nmea import EpochAssembler, NmeaDecoder
-from services.gnss.core import GnssCore, GnssParams
-from services.runtime.bus import ZenohBus
-from services.runtime.config import ZenohSettings
-from sim.gnss_emulator import GnssEmulator, GnssEmulatorParams, TrueAntenna
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.geodesy import LocalFrame
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.protocol.messages import GgaFixQuality
+from rowpilot.protocol.nmea import EpochAssembler, NmeaDecoder
+from rowpilot.services.gnss.core import GnssCore, GnssParams
+from rowpilot.services.runtime.bus import ZenohBus
+from rowpilot.services.runtime.config import ZenohSettings
+from rowpilot.sim.gnss_emulator import GnssEmulator, GnssEmulatorParams, TrueAntenna
 from support.pty_device import PtyDevice
 
 DATA = Path(__file__).resolve().parent / "data" / "nmea"

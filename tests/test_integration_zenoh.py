@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from protocol import messages as m
-from protocol.keys import KeySpace, Signal
-from services.runtime.bus import ZenohBus
-from services.runtime.config import ZenohSettings
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.services.runtime.bus import ZenohBus
+from rowpilot.services.runtime.config import ZenohSettings
 from support.examples import EXAMPLES
 
 pytestmark = pytest.mark.integration

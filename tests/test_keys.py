@@ -1,8 +1,8 @@
 import pytest
 from hypothesis import given, strategies as st
 
-from protocol.errors import InvalidKeyError, ProtocolError
-from protocol.keys import KeySpace, Signal, keyexpr_intersects, parse_key, validate_vehicle_id
+from rowpilot.protocol.errors import InvalidKeyError, ProtocolError
+from rowpilot.protocol.keys import KeySpace, Signal, keyexpr_intersects, parse_key, validate_vehicle_id
 
 
 def test_key_layout():

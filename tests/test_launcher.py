@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from protocol.keys import KeySpace
-from services.launcher.core import RestartPolicy, RestartState
-from services.runtime.bus import ZenohBus
-from services.runtime.config import ZenohSettings
+from rowpilot.protocol.keys import KeySpace
+from rowpilot.services.launcher.core import RestartPolicy, RestartState
+from rowpilot.services.runtime.bus import ZenohBus
+from rowpilot.services.runtime.config import ZenohSettings
 from conftest import free_port
 
 KEYS = KeySpace("uptest")
@@ -127,6 +127,6 @@ def test_up_refuses_unknown_service(tmp_path):
 
     cfg = tmp_path / "v.toml"
     cfg.write_text('[vehicle]\nid = "x"\nkind = "tracked"\n[launch]\nservices = ["gnss", "warp-drive"]\n')
-    proc = subprocess.run([sys.executable, "-m", "services", "up", "--config", str(cfg)], capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "rowpilot", "up", "--config", str(cfg)], capture_output=True,
                           text=True, timeout=60)
     assert proc.returncode == 2 and "warp-drive" in proc.stderr

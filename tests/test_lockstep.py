@@ -14,16 +14,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol import compass_tcm as tcm
-from protocol.geodesy import LocalFrame
-from protocol.messages import VehicleKind
-from protocol.nmea import GgaMessage, HdtMessage, NmeaFramer, decode_sentence
-from services.bench.tracking import Job, _merge, summarise
-from services.navigator.controllers import CONTROLLERS
-from services.navigator.core import RowStats
-from sim.compass_emulator import TcmEmulator, TcmEmulatorParams
-from sim.gnss_emulator import GnssEmulator, GnssEmulatorParams, TrueAntenna
-from sim.lockstep import (
+from rowpilot.protocol import compass_tcm as tcm
+from rowpilot.protocol.geodesy import LocalFrame
+from rowpilot.protocol.messages import VehicleKind
+from rowpilot.protocol.nmea import GgaMessage, HdtMessage, NmeaFramer, decode_sentence
+from rowpilot.bench.tracking import Job, _merge, summarise
+from rowpilot.services.navigator.controllers import CONTROLLERS
+from rowpilot.services.navigator.core import RowStats
+from rowpilot.sim.compass_emulator import TcmEmulator, TcmEmulatorParams
+from rowpilot.sim.gnss_emulator import GnssEmulator, GnssEmulatorParams, TrueAntenna
+from rowpilot.sim.lockstep import (
     CompassModel,
     GnssErrorModel,
     LockstepSettings,

@@ -6,9 +6,9 @@ import msgspec
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from protocol import messages as m
-from protocol.errors import MessageDecodeError
-from protocol.keys import KeySpace, Signal
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.errors import MessageDecodeError
+from rowpilot.protocol.keys import KeySpace, Signal
 from support.examples import EXAMPLES, OTHER_EXAMPLES
 
 KEYS = KeySpace("t1")

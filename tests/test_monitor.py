@@ -15,14 +15,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol import messages as m
-from protocol.keys import KeySpace, Signal
-from services.monitor.main import Feed, FeedParams, request_mode
-from services.monitor.render import (MAP_PLAN, MAP_TRACK, MAP_TURN, MARK_ALIVE, MARK_DEAD, SPARK_LEVELS,
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.services.monitor.main import Feed, FeedParams, request_mode
+from rowpilot.services.monitor.render import (MAP_PLAN, MAP_TRACK, MAP_TURN, MARK_ALIVE, MARK_DEAD, SPARK_LEVELS,
                                      DashboardView, ascii_map, heading_arrow, render_text, sparkline)
-from services.monitor.state import Fleet, MonitorParams, engage_outcome
-from services.runtime.bus import FakeBus, ZenohBus
-from services.runtime.config import ZenohSettings
+from rowpilot.services.monitor.state import Fleet, MonitorParams, engage_outcome
+from rowpilot.services.runtime.bus import FakeBus, ZenohBus
+from rowpilot.services.runtime.config import ZenohSettings
 
 from conftest import free_port
 

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.messages import NavEventKind, NavState, SteerRequest, VehicleKind, decode, encode
-from services.navigator.controllers import (
+from rowpilot.protocol.messages import NavEventKind, NavState, SteerRequest, VehicleKind, decode, encode
+from rowpilot.services.navigator.controllers import (
     CONTROLLERS,
     ControllerError,
     PaperPursuit,
@@ -26,8 +26,8 @@ from services.navigator.controllers import (
     make_controller,
     paper_heading_change,
 )
-from services.navigator.core import NavFix, Navigator, NavigatorParams, RowStats
-from services.navigator.paths import (
+from rowpilot.services.navigator.core import NavFix, Navigator, NavigatorParams, RowStats
+from rowpilot.services.navigator.paths import (
     ArcSegment,
     Path,
     SegmentKind,
@@ -36,8 +36,8 @@ from services.navigator.paths import (
     math_rad_to_heading_deg,
     polyline_path,
 )
-from services.navigator.plans import PlanParams, Side, plan_field
-from services.runtime.config import NavigatorConfig
+from rowpilot.services.navigator.plans import PlanParams, Side, plan_field
+from rowpilot.services.runtime.config import NavigatorConfig
 
 TRACKED, WHEELED = VehicleKind.TRACKED, VehicleKind.WHEELED
 NORTH = ab_line((0.0, -50.0), (0.0, 500.0))  # a northbound AB line along x = 0
@@ -358,7 +358,7 @@ def test_registry():
 
 
 def test_vehicle_model_from_config():
-    from services.runtime.config import default_vehicle_config
+    from rowpilot.services.runtime.config import default_vehicle_config
 
     tracked = VehicleModel.from_config(default_vehicle_config("t1", TRACKED))
     assert tracked.turn_radius_m == 0.5 and tracked.max_curvature_1pm == 2.0
@@ -614,10 +614,10 @@ def test_yaw_rate_is_estimated_from_headings():
 
 
 def test_navigator_tracks_through_rtk_float_within_the_grace_only():
-    from protocol.messages import VehicleKind
-    from services.navigator.controllers import make_controller
-    from services.navigator.core import NavFix, Navigator, NavigatorParams
-    from services.navigator.paths import ab_line
+    from rowpilot.protocol.messages import VehicleKind
+    from rowpilot.services.navigator.controllers import make_controller
+    from rowpilot.services.navigator.core import NavFix, Navigator, NavigatorParams
+    from rowpilot.services.navigator.paths import ab_line
 
     nav = Navigator(NavigatorParams(float_grace_s=2.0), make_controller("stanley", VehicleKind.TRACKED),
                     VehicleKind.TRACKED)

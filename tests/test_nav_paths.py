@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.geodesy import LocalFrame
-from protocol.messages import VehicleKind
-from services.navigator.paths import (
+from rowpilot.protocol.geodesy import LocalFrame
+from rowpilot.protocol.messages import VehicleKind
+from rowpilot.services.navigator.paths import (
     ArcSegment,
     CsvColumns,
     Path,
@@ -28,8 +28,8 @@ from services.navigator.paths import (
     polyline_path,
     wrap_deg,
 )
-from services.navigator.plans import PlanParams, Side, plan_field
-from services.runtime.errors import ServiceError
+from rowpilot.services.navigator.plans import PlanParams, Side, plan_field
+from rowpilot.services.runtime.errors import ServiceError
 
 coord = st.floats(-1000.0, 1000.0)
 heading = st.floats(0.0, 359.999)

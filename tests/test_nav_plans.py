@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.geodesy import LocalFrame
-from protocol.messages import NavPlan, VehicleKind, decode, encode
-from services.navigator.core import control_point_from_antenna
-from services.navigator.mission import (
+from rowpilot.protocol.geodesy import LocalFrame
+from rowpilot.protocol.messages import NavPlan, VehicleKind, decode, encode
+from rowpilot.services.navigator.core import control_point_from_antenna
+from rowpilot.services.navigator.mission import (
     Mission,
     MissionError,
     load_mission,
@@ -21,8 +21,8 @@ from services.navigator.mission import (
     mission_to_json,
     save_mission,
 )
-from services.navigator.paths import ArcSegment, Segment, SegmentKind, heading_to_math_rad, wrap_deg
-from services.navigator.plans import (
+from rowpilot.services.navigator.paths import ArcSegment, Segment, SegmentKind, heading_to_math_rad, wrap_deg
+from rowpilot.services.navigator.plans import (
     PlanError,
     PlanParams,
     Side,
@@ -32,7 +32,7 @@ from services.navigator.plans import (
     to_nav_plan,
     turn_depth_m,
 )
-from services.runtime.config import AntennaConfig
+from rowpilot.services.runtime.config import AntennaConfig
 
 TRACKED, WHEELED = VehicleKind.TRACKED, VehicleKind.WHEELED
 

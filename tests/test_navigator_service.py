@@ -6,16 +6,16 @@ import time
 
 import pytest
 
-from protocol import messages as m
-from protocol.keys import KeySpace, Signal
-from protocol.messages import VehicleKind
-from services.navigator import main as nav_main
-from services.navigator.controllers import VehicleModel, make_controller
-from services.navigator.mission import mission_from_plan
-from services.navigator.plans import PlanParams, Side, plan_field
-from services.runtime.bus import FakeBus
-from services.runtime.config import default_vehicle_config
-from services.runtime.service import serve
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.protocol.messages import VehicleKind
+from rowpilot.services.navigator import main as nav_main
+from rowpilot.services.navigator.controllers import VehicleModel, make_controller
+from rowpilot.services.navigator.mission import mission_from_plan
+from rowpilot.services.navigator.plans import PlanParams, Side, plan_field
+from rowpilot.services.runtime.bus import FakeBus
+from rowpilot.services.runtime.config import default_vehicle_config
+from rowpilot.services.runtime.service import serve
 
 KEYS = KeySpace("nv1")
 

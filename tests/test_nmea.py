@@ -15,10 +15,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol import nmea
-from protocol.errors import NmeaError, ProtocolError
-from protocol.geodesy import LocalFrame
-from protocol.nmea import (
+from rowpilot.protocol import nmea
+from rowpilot.protocol.errors import NmeaError, ProtocolError
+from rowpilot.protocol.geodesy import LocalFrame
+from rowpilot.protocol.nmea import (
     DEFAULT_MAX_SENTENCE_BYTES,
     FAST_SENTENCES,
     KNOT_MPS,
@@ -45,7 +45,7 @@ from protocol.nmea import (
     decode_sentence,
     nmea_checksum,
 )
-from sim.gnss_emulator import GnssEmulator, GnssEmulatorParams, TrueAntenna
+from rowpilot.sim.gnss_emulator import GnssEmulator, GnssEmulatorParams, TrueAntenna
 
 DATA = Path(__file__).parent / "data" / "nmea"
 
@@ -1040,7 +1040,7 @@ def test_time_and_date_edge_values(fast: bool) -> None:
 
 def test_epoch_waiting_for_its_gga_survives_a_late_read():
     """A read delayed past the timeout (loaded machine) must not drop the epoch."""
-    from protocol.nmea import EpochAssembler, EpochAssemblerParams, NmeaDecoder, build_sentence
+    from rowpilot.protocol.nmea import EpochAssembler, EpochAssemblerParams, NmeaDecoder, build_sentence
 
     dec = NmeaDecoder()
     asm = EpochAssembler(EpochAssemblerParams(timeout_s=0.05))

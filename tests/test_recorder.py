@@ -20,15 +20,15 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from mcap.reader import make_reader
 
-from protocol import messages as m
-from protocol.keys import KeySpace, Signal
-from services import cli
-from services.recorder import analysis, mcapio, replay as replay_mod
-from services.recorder.mcapio import RecordingReader, RecordingWriter
-from services.recorder.report import write_report
-from services.runtime.bus import FakeBus, ZenohBus
-from services.runtime.config import ZenohSettings, default_vehicle_config
-from services.runtime.service import serve
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot import cli
+from rowpilot.services.recorder import analysis, mcapio, replay as replay_mod
+from rowpilot.services.recorder.mcapio import RecordingReader, RecordingWriter
+from rowpilot.services.recorder.report import write_report
+from rowpilot.services.runtime.bus import FakeBus, ZenohBus
+from rowpilot.services.runtime.config import ZenohSettings, default_vehicle_config
+from rowpilot.services.runtime.service import serve
 
 PROBE = Path(__file__).resolve().parent / "support" / "probe_service.py"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

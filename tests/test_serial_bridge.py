@@ -15,10 +15,10 @@ from pathlib import Path
 
 import pytest
 
-from bridge import serial_bridge
-from protocol import messages as m
-from protocol.keys import KeySpace, Signal
-from protocol.steering_serial import (
+from rowpilot.bridge import serial_bridge
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.protocol.steering_serial import (
     ControllerFault,
     ControllerMode,
     ControllerStatus,
@@ -29,10 +29,10 @@ from protocol.steering_serial import (
     ValveSide,
     encode_frame,
 )
-from services.runtime.bus import FakeBus, ZenohBus
-from services.runtime.config import VehicleConfig, ZenohSettings, default_vehicle_config
-from services.runtime.errors import ConfigError
-from services.runtime.service import serve
+from rowpilot.services.runtime.bus import FakeBus, ZenohBus
+from rowpilot.services.runtime.config import VehicleConfig, ZenohSettings, default_vehicle_config
+from rowpilot.services.runtime.errors import ConfigError
+from rowpilot.services.runtime.service import serve
 from support.pty_device import PtyDevice
 
 VEHICLE = "serialtest"

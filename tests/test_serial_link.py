@@ -4,7 +4,7 @@ import asyncio
 
 import pytest
 
-from services.runtime.serial_link import SerialLink, SerialSettings
+from rowpilot.services.runtime.serial_link import SerialLink, SerialSettings
 from support.pty_device import PtyDevice
 
 

@@ -12,8 +12,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from services.steering.ackermann import right_wheel_from_bicycle
-from sim.dcmotor import (
+from rowpilot.services.steering.ackermann import right_wheel_from_bicycle
+from rowpilot.sim.dcmotor import (
     RPM_PER_RADPS,
     DCMotorParams,
     DCMotorState,
@@ -21,7 +21,7 @@ from sim.dcmotor import (
     steady_state,
     step_motor,
 )
-from sim.pneumatics import (
+from rowpilot.sim.pneumatics import (
     PneumaticParams,
     PneumaticState,
     ValveDirection,
@@ -29,9 +29,9 @@ from sim.pneumatics import (
     pressure_switch,
     step_pneumatics,
 )
-from sim.tracked import TrackedInputs, TrackedParams, TrackedState, clutch_speed_factor
-from sim.tracked import step as tracked_step
-from sim.wheeled import (
+from rowpilot.sim.tracked import TrackedInputs, TrackedParams, TrackedState, clutch_speed_factor
+from rowpilot.sim.tracked import step as tracked_step
+from rowpilot.sim.wheeled import (
     WheeledInputs,
     WheeledParams,
     WheeledSensorParams,
@@ -45,8 +45,8 @@ from sim.wheeled import (
     torque_signal_mv,
     torsion_torque_nm,
 )
-from sim.wheeled import step as wheeled_step
-from sim.world import OpenField, Orchard, OrchardLayout, Terrain
+from rowpilot.sim.wheeled import step as wheeled_step
+from rowpilot.sim.world import OpenField, Orchard, OrchardLayout, Terrain
 
 MOTOR = DCMotorParams.spec_12v_130w()
 RATED_SPEED_RADPS = 1050.0 / RPM_PER_RADPS  # spec: 1050 r/min

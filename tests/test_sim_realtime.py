@@ -6,10 +6,10 @@ import time
 
 import pytest
 
-from protocol import messages as m
-from protocol.keys import KeySpace, Signal
-from services.runtime.bus import ZenohBus
-from services.runtime.config import ZenohSettings
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.services.runtime.bus import ZenohBus
+from rowpilot.services.runtime.config import ZenohSettings
 
 pytestmark = pytest.mark.integration
 KEYS = KeySpace("simtest")
@@ -74,7 +74,7 @@ async def test_wheeled_sim_ecu_answers_on_slcan(router_endpoint, processes):
 
     import can
 
-    from protocol import steering_can as sc
+    from rowpilot.protocol import steering_can as sc
 
     sim = processes.rowpilot("sim", "--vehicle", KEYS.vehicle, "--vehicle-kind", "wheeled", "--connect",
                              router_endpoint, "--speed-kmh", "0", "--log-level", "WARNING",

@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.errors import CanCodecError
-from protocol.slcan import (
+from rowpilot.protocol.errors import CanCodecError
+from rowpilot.protocol.slcan import (
     ACK_EXTENDED,
     ACK_STANDARD,
     ERROR,

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import can
 import pytest
 
-from protocol.slcan import Close, Empty, Open, SetBitrate, StatusFlag, Transmit
-from protocol.steering_can import (
+from rowpilot.protocol.slcan import Close, Empty, Open, SetBitrate, StatusFlag, Transmit
+from rowpilot.protocol.steering_can import (
     ECU_TO_HOST_ID,
     HOST_TO_ECU_ID,
     EcuFault,
@@ -27,9 +27,9 @@ from protocol.steering_can import (
     decode_ecu_status,
     encode_host_command,
 )
-from sim.ecu import EcuFirmware, EcuOutputs, EcuParams, EcuSensors, hall_voltage_for_angle
-from sim.ecu_runner import EcuSimulation
-from sim.slcan_adapter import SlcanPtyAdapter
+from rowpilot.sim.ecu import EcuFirmware, EcuOutputs, EcuParams, EcuSensors, hall_voltage_for_angle
+from rowpilot.sim.ecu_runner import EcuSimulation
+from rowpilot.sim.slcan_adapter import SlcanPtyAdapter
 
 TIMEOUT_S = 20.0
 MANUAL = encode_host_command(HostCommand(EcuMode.MANUAL, 0.0, 1))

@@ -16,8 +16,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.errors import CanCodecError
-from protocol.steering_can import (
+from rowpilot.protocol.errors import CanCodecError
+from rowpilot.protocol.steering_can import (
     ANGLE_RAW_MAX,
     BITRATE_DEFAULT,
     DBC_PATH,

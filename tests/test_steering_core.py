@@ -16,11 +16,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.messages import Mode, SteerRequest, ValveDirection, VehicleKind
-from protocol.steering_can import RATE_MAX_RADPS, RATE_MIN_RADPS, rate_code_to_radps
-from services.runtime.config import VehicleConfig, vehicle_config_from_dict
-from services.runtime.errors import ConfigError
-from services.steering.core import (
+from rowpilot.protocol.messages import Mode, SteerRequest, ValveDirection, VehicleKind
+from rowpilot.protocol.steering_can import RATE_MAX_RADPS, RATE_MIN_RADPS, rate_code_to_radps
+from rowpilot.services.runtime.config import VehicleConfig, vehicle_config_from_dict
+from rowpilot.services.runtime.errors import ConfigError
+from rowpilot.services.steering.core import (
     ActuatorMonitor,
     ActuatorMonitorParams,
     CalibrationPoint,
@@ -43,7 +43,7 @@ from services.steering.core import (
     wheeled_params_from_config,
     wheeled_setpoint,
 )
-from services.steering.heading_pid import (
+from rowpilot.services.steering.heading_pid import (
     HeadingPid,
     HeadingPidParams,
     ValveOutput,

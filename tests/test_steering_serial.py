@@ -17,8 +17,8 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from protocol.errors import ProtocolError, SerialFrameError
-from protocol.steering_serial import (
+from rowpilot.protocol.errors import ProtocolError, SerialFrameError
+from rowpilot.protocol.steering_serial import (
     MAX_FRAME_SIZE,
     MAX_PAYLOAD_SIZE,
     SYNC,

@@ -6,14 +6,14 @@ import time
 
 import pytest
 
-from protocol import messages as m
-from protocol.keys import KeySpace, Signal
-from protocol.messages import Mode, ValveDirection, VehicleKind
-from services.runtime.bus import FakeBus
-from services.runtime.config import default_vehicle_config
-from services.runtime.service import serve
-from services.steering import main as steering_main
-from services.steering.core import wheeled_params_from_config, wheeled_setpoint
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.protocol.messages import Mode, ValveDirection, VehicleKind
+from rowpilot.services.runtime.bus import FakeBus
+from rowpilot.services.runtime.config import default_vehicle_config
+from rowpilot.services.runtime.service import serve
+from rowpilot.services.steering import main as steering_main
+from rowpilot.services.steering.core import wheeled_params_from_config, wheeled_setpoint
 
 KEYS = KeySpace("st1")
 

@@ -20,7 +20,7 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from protocol.messages import (
+from rowpilot.protocol.messages import (
     CompassAttitude,
     GgaFixQuality,
     GnssFix,
@@ -30,9 +30,9 @@ from protocol.messages import (
     SteerStatus,
     VehicleKind,
 )
-from services.runtime.config import load_vehicle_config, vehicle_config_from_dict
-from services.runtime.errors import ConfigError
-from services.supervisor.core import (
+from rowpilot.services.runtime.config import load_vehicle_config, vehicle_config_from_dict
+from rowpilot.services.runtime.errors import ConfigError
+from rowpilot.services.supervisor.core import (
     DEFAULT_REQUIRED_SERVICES,
     AlarmCode,
     EventKind,

@@ -7,13 +7,13 @@ import time
 
 import pytest
 
-from protocol import messages as m
-from protocol.keys import KeySpace, Signal
-from protocol.messages import Mode, VehicleKind
-from services.runtime.bus import FakeBus
-from services.runtime.config import default_vehicle_config
-from services.runtime.service import serve
-from services.supervisor import main as sup_main
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.protocol.messages import Mode, VehicleKind
+from rowpilot.services.runtime.bus import FakeBus
+from rowpilot.services.runtime.config import default_vehicle_config
+from rowpilot.services.runtime.service import serve
+from rowpilot.services.supervisor import main as sup_main
 
 KEYS = KeySpace("sv1")
 SERVICES = ("gnss", "navigator", "steering", "bridge-can")

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from protocol import steering_serial as rs
-from protocol.messages import ValveDirection
-from services.steering.heading_pid import heading_error_left_deg
-from sim import tracked
-from sim.tracked_controller import TrackedControllerEmulator, TrackedControllerParams
+from rowpilot.protocol import steering_serial as rs
+from rowpilot.protocol.messages import ValveDirection
+from rowpilot.services.steering.heading_pid import heading_error_left_deg
+from rowpilot.sim import tracked
+from rowpilot.sim.tracked_controller import TrackedControllerEmulator, TrackedControllerParams
 
 
 def _run(emu, state, params, t0, t1, dt, rng, send=None, speed=0.55):

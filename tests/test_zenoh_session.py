@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from services.runtime.config import ZenohMode, ZenohSettings
-from services.runtime.errors import ConfigError
-from services.runtime.zenoh_session import open_session, zenoh_config_dict
+from rowpilot.services.runtime.config import ZenohMode, ZenohSettings
+from rowpilot.services.runtime.errors import ConfigError
+from rowpilot.services.runtime.zenoh_session import open_session, zenoh_config_dict
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -12,9 +12,9 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 
-from protocol import compass_tcm as tcm
-from protocol.messages import CompassAttitude
-from protocol.nmea import HdgMessage, HdtMessage
+from rowpilot.protocol import compass_tcm as tcm
+from rowpilot.protocol.messages import CompassAttitude
+from rowpilot.protocol.nmea import HdgMessage, HdtMessage
 
 
 def wrap_360(angle_deg: float) -> float:

@@ -9,14 +9,14 @@ import asyncio
 import dataclasses
 import logging
 
-from protocol import compass_tcm as tcm
-from protocol.keys import Signal
-from protocol.nmea import HdgMessage, HdtMessage, NmeaDecoder
-from services.compass.core import AttitudeParams, TcmStartup, attitude_from_nmea, attitude_from_tcm
-from services.runtime.config import CompassProtocol, VehicleConfig
-from services.runtime.errors import DeviceError
-from services.runtime.serial_link import SerialLink, SerialSettings
-from services.runtime.service import ServiceContext, run_service
+from rowpilot.protocol import compass_tcm as tcm
+from rowpilot.protocol.keys import Signal
+from rowpilot.protocol.nmea import HdgMessage, HdtMessage, NmeaDecoder
+from rowpilot.services.compass.core import AttitudeParams, TcmStartup, attitude_from_nmea, attitude_from_tcm
+from rowpilot.services.runtime.config import CompassProtocol, VehicleConfig
+from rowpilot.services.runtime.errors import DeviceError
+from rowpilot.services.runtime.serial_link import SerialLink, SerialSettings
+from rowpilot.services.runtime.service import ServiceContext, run_service
 
 log = logging.getLogger(__name__)
 POLL_PERIOD_S = 0.05

@@ -13,9 +13,9 @@ import datetime as dt
 import math
 from dataclasses import dataclass
 
-from protocol.geodesy import LocalFrame
-from protocol.messages import GgaFixQuality, GnssFix, GnssHeading
-from protocol.nmea import GnssEpoch
+from rowpilot.protocol.geodesy import LocalFrame
+from rowpilot.protocol.messages import GgaFixQuality, GnssFix, GnssHeading
+from rowpilot.protocol.nmea import GnssEpoch
 
 
 @dataclass(frozen=True)

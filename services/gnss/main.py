@@ -14,12 +14,12 @@ import asyncio
 import dataclasses
 import logging
 
-from protocol.keys import Signal
-from protocol.nmea import EpochAssembler, EpochAssemblerParams, EpochPart, NmeaDecoder
-from services.gnss.core import GnssCore, GnssParams
-from services.runtime.serial_link import SerialLink, SerialSettings
-from services.runtime.config import VehicleConfig
-from services.runtime.service import ServiceContext, run_service
+from rowpilot.protocol.keys import Signal
+from rowpilot.protocol.nmea import EpochAssembler, EpochAssemblerParams, EpochPart, NmeaDecoder
+from rowpilot.services.gnss.core import GnssCore, GnssParams
+from rowpilot.services.runtime.serial_link import SerialLink, SerialSettings
+from rowpilot.services.runtime.config import VehicleConfig
+from rowpilot.services.runtime.service import ServiceContext, run_service
 
 log = logging.getLogger(__name__)
 POLL_PERIOD_S = 0.02

@@ -14,12 +14,12 @@ import logging
 import signal
 from pathlib import Path
 
-from services.cli import COMMANDS
-from services.launcher.core import RestartPolicy
-from services.launcher.procs import ChildSpec, Supervisor
-from services.runtime.config import load_vehicle_config
-from services.runtime.errors import ConfigError
-from services.runtime.service import EXIT_CONFIG, EXIT_OK, setup_logging
+from rowpilot.cli import COMMANDS
+from rowpilot.services.launcher.core import RestartPolicy
+from rowpilot.services.launcher.procs import ChildSpec, Supervisor
+from rowpilot.services.runtime.config import load_vehicle_config
+from rowpilot.services.runtime.errors import ConfigError
+from rowpilot.services.runtime.service import EXIT_CONFIG, EXIT_OK, setup_logging
 
 log = logging.getLogger(__name__)
 SERVICES = {c.name for c in COMMANDS} - {"up", "demo", "bench", "report", "replay", "monitor", "calibrate"}

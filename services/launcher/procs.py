@@ -3,7 +3,7 @@
 Every child is a ``python -m services <command> ...`` in its own process group,
 with ``ROWPILOT_PARENT_PID`` set so that it asks the kernel to SIGTERM it when
 the launcher dies (prctl PR_SET_PDEATHSIG, done by the child itself in
-services/cli.py: no ``preexec_fn`` in a threaded parent). Stopping is SIGTERM to
+rowpilot/cli.py: no ``preexec_fn`` in a threaded parent). Stopping is SIGTERM to
 the group, then SIGKILL after a grace period: no process is left behind, even
 when the launcher itself is killed.
 """
@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from services.launcher.core import RestartPolicy, RestartState
+from rowpilot.services.launcher.core import RestartPolicy, RestartState
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +63,7 @@ class Child:
             stderr = open(self.spec.log_file, "ab")  # noqa: SIM115 - handed to the child
         try:
             self.proc = await asyncio.create_subprocess_exec(
-                sys.executable, "-m", "services", *self.spec.argv,
+                sys.executable, "-m", "rowpilot", *self.spec.argv,
                 stdin=asyncio.subprocess.DEVNULL, stdout=self.spec.stdout, stderr=stderr,
                 env=child_env(), start_new_session=True)
         finally:

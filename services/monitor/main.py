@@ -31,14 +31,14 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import TextIO
 
-from protocol import messages as m
-from protocol.keys import ROOT, KeySpace, Signal
-from services.monitor import render
-from services.monitor.state import EngageOutcome, Fleet, MonitorParams, VehicleSnapshot, engage_outcome
-from services.runtime.bus import Bus, Inbox, LivelinessChange, Overflow, Sample, ZenohBus
-from services.runtime.config import ZenohSettings
-from services.runtime.errors import ConfigError, ServiceError
-from services.runtime.service import EXIT_CONFIG, resolve_config, setup_logging
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import ROOT, KeySpace, Signal
+from rowpilot.services.monitor import render
+from rowpilot.services.monitor.state import EngageOutcome, Fleet, MonitorParams, VehicleSnapshot, engage_outcome
+from rowpilot.services.runtime.bus import Bus, Inbox, LivelinessChange, Overflow, Sample, ZenohBus
+from rowpilot.services.runtime.config import ZenohSettings
+from rowpilot.services.runtime.errors import ConfigError, ServiceError
+from rowpilot.services.runtime.service import EXIT_CONFIG, resolve_config, setup_logging
 
 log = logging.getLogger(__name__)
 

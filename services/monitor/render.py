@@ -27,9 +27,9 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
-from protocol import messages as m
-from protocol.keys import Signal
-from services.monitor.state import EngageOutcome, VehicleSnapshot, quality_name
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import Signal
+from rowpilot.services.monitor.state import EngageOutcome, VehicleSnapshot, quality_name
 
 SPARK_LEVELS: Final = "▁▂▃▄▅▆▇█"
 MARK_ALIVE: Final = "✔"

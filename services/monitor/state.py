@@ -27,9 +27,9 @@ from typing import Any, Final
 
 import msgspec
 
-from protocol import messages as m
-from protocol.errors import InvalidKeyError, MessageDecodeError
-from protocol.keys import ParsedKey, Signal, parse_key
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.errors import InvalidKeyError, MessageDecodeError
+from rowpilot.protocol.keys import ParsedKey, Signal, parse_key
 
 HEALTH_DOMAIN: Final = "health"
 DIAG_DOMAIN: Final = "diag"

@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any, ClassVar
 
-from protocol.messages import VehicleKind
-from services.navigator.paths import (
+from rowpilot.protocol.messages import VehicleKind
+from rowpilot.services.navigator.paths import (
     ArcSegment,
     Path,
     PathProjection,
@@ -35,8 +35,8 @@ from services.navigator.paths import (
     heading_to_math_rad,
     wrap_rad,
 )
-from services.runtime.config import VehicleConfig
-from services.runtime.errors import ServiceError
+from rowpilot.services.runtime.config import VehicleConfig
+from rowpilot.services.runtime.errors import ServiceError
 
 __all__ = [
     "CONTROLLERS",

@@ -26,10 +26,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
-from protocol.messages import GgaFixQuality, NavEvent, NavEventKind, NavState, SteerRequest, VehicleKind
-from services.navigator.controllers import Controller, TrackingInput
-from services.navigator.paths import Path, PathError, PathProjection, SegmentKind, heading_to_math_rad, wrap_deg
-from services.runtime.config import AntennaConfig, NavigatorConfig
+from rowpilot.protocol.messages import GgaFixQuality, NavEvent, NavEventKind, NavState, SteerRequest, VehicleKind
+from rowpilot.services.navigator.controllers import Controller, TrackingInput
+from rowpilot.services.navigator.paths import Path, PathError, PathProjection, SegmentKind, heading_to_math_rad, wrap_deg
+from rowpilot.services.runtime.config import AntennaConfig, NavigatorConfig
 
 __all__ = [
     "NavFix",

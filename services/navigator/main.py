@@ -17,15 +17,15 @@ import dataclasses
 import logging
 import types
 
-from protocol import messages as m
-from protocol.keys import Signal
-from protocol.messages import VehicleKind
-from services.navigator.controllers import VehicleModel, make_controller
-from services.navigator.core import NavFix, Navigator, NavigatorParams, control_point_from_antenna
-from services.navigator.mission import Mission, MissionError, load_mission
-from services.runtime.bus import INPUT_INBOX, Overflow
-from services.runtime.errors import ConfigError
-from services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import Signal
+from rowpilot.protocol.messages import VehicleKind
+from rowpilot.services.navigator.controllers import VehicleModel, make_controller
+from rowpilot.services.navigator.core import NavFix, Navigator, NavigatorParams, control_point_from_antenna
+from rowpilot.services.navigator.mission import Mission, MissionError, load_mission
+from rowpilot.services.runtime.bus import INPUT_INBOX, Overflow
+from rowpilot.services.runtime.errors import ConfigError
+from rowpilot.services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
 
 log = logging.getLogger(__name__)
 

@@ -27,11 +27,11 @@ from pathlib import Path as FilePath
 
 import msgspec
 
-from protocol.geodesy import LocalFrame
-from protocol.messages import NavPlan, VehicleKind
-from services.navigator.paths import ArcSegment, Path, PathError, PathSegment, Segment, SegmentKind
-from services.navigator.plans import FieldPlan, PlanError, PlanParams, Side, plan_field, to_nav_plan
-from services.runtime.errors import ServiceError
+from rowpilot.protocol.geodesy import LocalFrame
+from rowpilot.protocol.messages import NavPlan, VehicleKind
+from rowpilot.services.navigator.paths import ArcSegment, Path, PathError, PathSegment, Segment, SegmentKind
+from rowpilot.services.navigator.plans import FieldPlan, PlanError, PlanParams, Side, plan_field, to_nav_plan
+from rowpilot.services.runtime.errors import ServiceError
 
 __all__ = [
     "FORMAT",

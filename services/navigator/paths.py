@@ -32,8 +32,8 @@ from dataclasses import dataclass, field
 from pathlib import Path as FilePath
 from typing import Any, TypeAlias
 
-from protocol.geodesy import LocalFrame
-from services.runtime.errors import ServiceError
+from rowpilot.protocol.geodesy import LocalFrame
+from rowpilot.services.runtime.errors import ServiceError
 
 __all__ = [
     "ArcSegment",

@@ -28,8 +28,8 @@ import enum
 import math
 from dataclasses import dataclass
 
-from protocol.messages import NavPlan, PlanSegment, VehicleKind
-from services.navigator.paths import (
+from rowpilot.protocol.messages import NavPlan, PlanSegment, VehicleKind
+from rowpilot.services.navigator.paths import (
     ArcSegment,
     Path,
     PathSegment,
@@ -37,7 +37,7 @@ from services.navigator.paths import (
     SegmentKind,
     math_rad_to_heading_deg,
 )
-from services.runtime.errors import ServiceError
+from rowpilot.services.runtime.errors import ServiceError
 
 __all__ = [
     "FieldPlan",

@@ -34,9 +34,9 @@ from typing import Iterable, Sequence
 import msgspec
 import numpy as np
 
-from protocol import messages as m
-from protocol.errors import InvalidKeyError
-from protocol.keys import ParsedKey, Signal, parse_key
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.errors import InvalidKeyError
+from rowpilot.protocol.keys import ParsedKey, Signal, parse_key
 
 DIAG_DOMAIN = "diag"
 ROW_SEGMENT_KIND = "row"

@@ -45,8 +45,8 @@ from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
-from services.recorder.analysis import message_type_for_key
-from services.runtime.errors import ServiceError
+from rowpilot.services.recorder.analysis import message_type_for_key
+from rowpilot.services.runtime.errors import ServiceError
 
 log = logging.getLogger(__name__)
 

@@ -21,10 +21,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from services.recorder.mcapio import DEFAULT_CHUNK_SIZE, RecordingWriter
-from services.runtime.bus import Inbox, Overflow, Sample
-from services.runtime.errors import ConfigError
-from services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
+from rowpilot.services.recorder.mcapio import DEFAULT_CHUNK_SIZE, RecordingWriter
+from rowpilot.services.runtime.bus import Inbox, Overflow, Sample
+from rowpilot.services.runtime.errors import ConfigError
+from rowpilot.services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
 
 log = logging.getLogger(__name__)
 

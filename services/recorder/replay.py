@@ -26,13 +26,13 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-from protocol.errors import InvalidKeyError
-from protocol.keys import ROOT, keyexpr_intersects, validate_vehicle_id
-from services.recorder.mcapio import RecordingError, RecordingReader, read_metadata
-from services.runtime.bus import Publisher, ZenohBus
-from services.runtime.config import VehicleConfig
-from services.runtime.errors import ConfigError, ServiceError
-from services.runtime.service import (EXIT_CONFIG, EXIT_FATAL, EXIT_OK, ServiceContext, resolve_config, serve,
+from rowpilot.protocol.errors import InvalidKeyError
+from rowpilot.protocol.keys import ROOT, keyexpr_intersects, validate_vehicle_id
+from rowpilot.services.recorder.mcapio import RecordingError, RecordingReader, read_metadata
+from rowpilot.services.runtime.bus import Publisher, ZenohBus
+from rowpilot.services.runtime.config import VehicleConfig
+from rowpilot.services.runtime.errors import ConfigError, ServiceError
+from rowpilot.services.runtime.service import (EXIT_CONFIG, EXIT_FATAL, EXIT_OK, ServiceContext, resolve_config, serve,
                                       setup_logging)
 
 log = logging.getLogger(__name__)

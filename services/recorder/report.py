@@ -25,11 +25,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Iterable, Iterator, Mapping
 
-from protocol import messages as m
-from protocol.errors import MessageDecodeError
-from services.recorder.analysis import ModeChange, Record, RowTable, RunAnalysis, analyse, decode_record
-from services.recorder.mcapio import RecordedMessage, RecordingError, RecordingReader
-from services.runtime.service import setup_logging
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.errors import MessageDecodeError
+from rowpilot.services.recorder.analysis import ModeChange, Record, RowTable, RunAnalysis, analyse, decode_record
+from rowpilot.services.recorder.mcapio import RecordedMessage, RecordingError, RecordingReader
+from rowpilot.services.runtime.service import setup_logging
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

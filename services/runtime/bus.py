@@ -22,10 +22,10 @@ from typing import Any, Callable, Generic, TypeVar
 
 import msgspec
 
-from protocol import messages
-from protocol.keys import keyexpr_intersects
-from services.runtime.config import ZenohSettings
-from services.runtime.errors import TransportError
+from rowpilot.protocol import messages
+from rowpilot.protocol.keys import keyexpr_intersects
+from rowpilot.services.runtime.config import ZenohSettings
+from rowpilot.services.runtime.errors import TransportError
 
 log = logging.getLogger(__name__)
 
@@ -254,7 +254,7 @@ class ZenohBus(Bus):
     @classmethod
     async def connect(cls, settings: ZenohSettings, *, retry_max_s: float = 5.0) -> "ZenohBus":
         """Open the session; a client retries (with backoff) until its router answers."""
-        from services.runtime.zenoh_session import open_session
+        from rowpilot.services.runtime.zenoh_session import open_session
 
         loop = asyncio.get_running_loop()
         delay = 0.2

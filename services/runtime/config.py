@@ -18,10 +18,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-from protocol.errors import InvalidKeyError
-from protocol.keys import validate_vehicle_id
-from protocol.messages import VehicleKind
-from services.runtime.errors import ConfigError
+from rowpilot.protocol.errors import InvalidKeyError
+from rowpilot.protocol.keys import validate_vehicle_id
+from rowpilot.protocol.messages import VehicleKind
+from rowpilot.services.runtime.errors import ConfigError
 
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 

@@ -12,7 +12,7 @@ import collections
 import logging
 from dataclasses import dataclass, field
 
-from protocol import messages
+from rowpilot.protocol import messages
 
 
 @dataclass

@@ -18,7 +18,7 @@ from typing import Callable
 
 import serial
 
-from services.runtime.errors import DeviceError
+from rowpilot.services.runtime.errors import DeviceError
 
 log = logging.getLogger(__name__)
 

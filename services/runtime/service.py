@@ -22,15 +22,15 @@ from typing import Awaitable, Callable, TypeVar
 
 import msgspec
 
-from protocol import messages
-from protocol.errors import MessageDecodeError
-from protocol.keys import KeySpace
-from protocol.messages import VehicleKind
-from services.runtime import config as cfgmod
-from services.runtime.bus import Bus, Sample, ZenohBus
-from services.runtime.config import VehicleConfig, ZenohMode
-from services.runtime.diagnostics import Diagnostics
-from services.runtime.errors import ConfigError, ServiceError
+from rowpilot.protocol import messages
+from rowpilot.protocol.errors import MessageDecodeError
+from rowpilot.protocol.keys import KeySpace
+from rowpilot.protocol.messages import VehicleKind
+from rowpilot.services.runtime import config as cfgmod
+from rowpilot.services.runtime.bus import Bus, Sample, ZenohBus
+from rowpilot.services.runtime.config import VehicleConfig, ZenohMode
+from rowpilot.services.runtime.diagnostics import Diagnostics
+from rowpilot.services.runtime.errors import ConfigError, ServiceError
 
 log = logging.getLogger(__name__)
 _service_log = logging.getLogger("services")

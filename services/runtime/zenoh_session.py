@@ -16,8 +16,8 @@ from typing import Any
 import json5
 import zenoh
 
-from services.runtime.config import DEFAULT_ROUTER_ENDPOINT, ZenohMode, ZenohSettings
-from services.runtime.errors import ConfigError, TransportError
+from rowpilot.services.runtime.config import DEFAULT_ROUTER_ENDPOINT, ZenohMode, ZenohSettings
+from rowpilot.services.runtime.errors import ConfigError, TransportError
 
 log = logging.getLogger(__name__)
 

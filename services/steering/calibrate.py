@@ -22,12 +22,12 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from protocol import messages as m
-from protocol.errors import MessageDecodeError
-from protocol.keys import Signal, parse_key
-from services.runtime.errors import ServiceError
-from services.runtime.service import EXIT_CONFIG, EXIT_OK, resolve_config, setup_logging
-from services.steering.core import (CalibrationPoint, WasFit, fit_circle, fit_was_calibration,
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.errors import MessageDecodeError
+from rowpilot.protocol.keys import Signal, parse_key
+from rowpilot.services.runtime.errors import ServiceError
+from rowpilot.services.runtime.service import EXIT_CONFIG, EXIT_OK, resolve_config, setup_logging
+from rowpilot.services.steering.core import (CalibrationPoint, WasFit, fit_circle, fit_was_calibration,
                                     rear_axle_radius_from_point_radius_m, right_wheel_reference_from_turn_radius_deg)
 
 log = logging.getLogger(__name__)
@@ -113,7 +113,7 @@ def _measure(window: list[Sample], wheelbase_m: float, track_m: float, forward_m
 
 def samples_from_recording(path: Path, vehicle: str | None) -> list[Sample]:
     """Pair every gnss/fix with the latest steer/status wheel angle before it."""
-    from services.recorder.mcapio import RecordingReader
+    from rowpilot.services.recorder.mcapio import RecordingReader
 
     out: list[Sample] = []
     wheel: float | None = None

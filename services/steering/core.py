@@ -35,23 +35,23 @@ from typing import Final
 
 import numpy as np
 
-from protocol.messages import Mode, SteerCommand, SteerRequest, VehicleKind
-from protocol.steering_can import (
+from rowpilot.protocol.messages import Mode, SteerCommand, SteerRequest, VehicleKind
+from rowpilot.protocol.steering_can import (
     ANGLE_MAX_DEG,
     ANGLE_MIN_DEG,
     RATE_MIN_RADPS,
     radps_to_rate_code,
     rate_code_to_radps,
 )
-from protocol.steering_serial import heading_change_from_angle_deg
-from services.runtime.config import SteeringConfig, VehicleConfig
-from services.runtime.errors import ServiceError
-from services.steering.ackermann import (
+from rowpilot.protocol.steering_serial import heading_change_from_angle_deg
+from rowpilot.services.runtime.config import SteeringConfig, VehicleConfig
+from rowpilot.services.runtime.errors import ServiceError
+from rowpilot.services.steering.ackermann import (
     MAX_BICYCLE_ANGLE_DEG,
     bicycle_from_right_wheel,
     right_wheel_from_bicycle,
 )
-from services.steering.heading_pid import HeadingPid, HeadingPidParams, ValveOutput, wrap_heading_deg
+from rowpilot.services.steering.heading_pid import HeadingPid, HeadingPidParams, ValveOutput, wrap_heading_deg
 
 __all__ = [
     "ActuatorMonitor",

@@ -56,7 +56,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from protocol.messages import ValveDirection
+from rowpilot.protocol.messages import ValveDirection
 
 __all__ = [
     "HeadingPid",

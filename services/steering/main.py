@@ -19,12 +19,12 @@ import logging
 
 import msgspec
 
-from protocol import messages as m
-from protocol.keys import Signal
-from protocol.messages import Mode, VehicleKind
-from services.runtime.bus import INPUT_INBOX, Inbox, Overflow, Sample
-from services.runtime.service import ServiceContext, run_service
-from services.steering.core import (ActuatorMonitor, TrackedSteering, WheeledSteering, monitor_params_from_config,
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import Signal
+from rowpilot.protocol.messages import Mode, VehicleKind
+from rowpilot.services.runtime.bus import INPUT_INBOX, Inbox, Overflow, Sample
+from rowpilot.services.runtime.service import ServiceContext, run_service
+from rowpilot.services.steering.core import (ActuatorMonitor, TrackedSteering, WheeledSteering, monitor_params_from_config,
                                     tracked_params_from_config, wheeled_params_from_config)
 
 log = logging.getLogger(__name__)

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any, Final
 
-from protocol.messages import (
+from rowpilot.protocol.messages import (
     CompassAttitude,
     EngageReply,
     GgaFixQuality,
@@ -50,8 +50,8 @@ from protocol.messages import (
     SupervisorMode,
     VehicleKind,
 )
-from services.runtime.config import VehicleConfig
-from services.runtime.errors import ConfigError
+from rowpilot.services.runtime.config import VehicleConfig
+from rowpilot.services.runtime.errors import ConfigError
 
 
 class AlarmCode(str, enum.Enum):

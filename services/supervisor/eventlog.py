@@ -23,10 +23,10 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from protocol.errors import MessageDecodeError
-from protocol.messages import Mode, SupervisorEvent, decode, encode
-from services.runtime.errors import ServiceError
-from services.supervisor.core import EventKind, LastRun
+from rowpilot.protocol.errors import MessageDecodeError
+from rowpilot.protocol.messages import Mode, SupervisorEvent, decode, encode
+from rowpilot.services.runtime.errors import ServiceError
+from rowpilot.services.supervisor.core import EventKind, LastRun
 
 DEFAULT_TAIL_EVENTS = 100
 # How far back read_tail looks in each file: enough for DEFAULT_TAIL_EVENTS

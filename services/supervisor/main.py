@@ -17,15 +17,15 @@ import asyncio
 import logging
 from pathlib import Path
 
-from protocol import messages as m
-from protocol.errors import MessageDecodeError
-from protocol.keys import Signal
-from protocol.messages import Mode, VehicleKind
-from services.runtime.bus import INPUT_INBOX, Overflow, Request
-from services.runtime.errors import ConfigError, ServiceError
-from services.runtime.service import ServiceContext, run_service
-from services.supervisor.core import Outputs, Supervisor, SupervisorParams
-from services.supervisor.eventlog import EventLog, read_tail
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.errors import MessageDecodeError
+from rowpilot.protocol.keys import Signal
+from rowpilot.protocol.messages import Mode, VehicleKind
+from rowpilot.services.runtime.bus import INPUT_INBOX, Overflow, Request
+from rowpilot.services.runtime.errors import ConfigError, ServiceError
+from rowpilot.services.runtime.service import ServiceContext, run_service
+from rowpilot.services.supervisor.core import Outputs, Supervisor, SupervisorParams
+from rowpilot.services.supervisor.eventlog import EventLog, read_tail
 
 log = logging.getLogger(__name__)
 

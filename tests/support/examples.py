@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from protocol import messages as m
-from protocol.keys import Signal
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import Signal
 
 STAMP = 1_765_000_000.25
 

@@ -17,12 +17,12 @@ import subprocess
 import sys
 import time
 
-from protocol import messages as m
-from protocol.keys import KeySpace
-from services.bench.stats import summary
-from services.runtime.bus import ZenohBus
-from services.runtime.config import ZenohMode, ZenohSettings
-from services.runtime.zenoh_session import open_session
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import KeySpace
+from rowpilot.bench.stats import summary
+from rowpilot.services.runtime.bus import ZenohBus
+from rowpilot.services.runtime.config import ZenohMode, ZenohSettings
+from rowpilot.services.runtime.zenoh_session import open_session
 
 KEYS = KeySpace("bench")
 

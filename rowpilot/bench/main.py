@@ -15,12 +15,12 @@ import logging
 import sys
 
 BENCHES = {
-    "runtime": ("services.bench.runtime", "Zenoh hop latency and liveliness loss on SIGKILL"),
-    "sensors": ("services.bench.sensors", "GNSS sentence-to-publish latency and parse throughput"),
-    "tracking": ("services.bench.tracking", "path tracking of every controller in the lockstep simulator"),
-    "steering": ("services.bench.steering", "ECU step responses and the bridge's 50 Hz transmit jitter"),
-    "safety": ("services.bench.safety", "trip-to-manual latencies"),
-    "sim": ("services.bench.sim", "lockstep simulator speed"),
+    "runtime": ("rowpilot.bench.runtime", "Zenoh hop latency and liveliness loss on SIGKILL"),
+    "sensors": ("rowpilot.bench.sensors", "GNSS sentence-to-publish latency and parse throughput"),
+    "tracking": ("rowpilot.bench.tracking", "path tracking of every controller in the lockstep simulator"),
+    "steering": ("rowpilot.bench.steering", "ECU step responses and the bridge's 50 Hz transmit jitter"),
+    "safety": ("rowpilot.bench.safety", "trip-to-manual latencies"),
+    "sim": ("rowpilot.bench.sim", "lockstep simulator speed"),
 }
 
 

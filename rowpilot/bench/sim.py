@@ -13,9 +13,9 @@ from __future__ import annotations
 import argparse
 import time
 
-from protocol.messages import VehicleKind
-from services.navigator.controllers import CONTROLLERS
-from sim.lockstep import LockstepSettings, field_plan, orchard_plan, run_lockstep
+from rowpilot.protocol.messages import VehicleKind
+from rowpilot.services.navigator.controllers import CONTROLLERS
+from rowpilot.sim.lockstep import LockstepSettings, field_plan, orchard_plan, run_lockstep
 
 GOAL_X = 200.0
 

@@ -35,7 +35,7 @@ error out of nowhere), ``place_east_m`` + ``place_heading_deg`` (put the control
 point back on a north-south line, north unchanged), ``straighten`` (wheels to
 0 deg), ``gnss_heading_silent`` (drop the HDT sentences: the second antenna lost).
 
-Usage: ``python tests/support/ecu_harness.py --config VEHICLE.toml [--start E,N,H]
+Usage: ``python -m rowpilot.sim.bus_tap --config VEHICLE.toml [--start E,N,H]
 [--speed-kmh V] [--seed N]``; prints the device JSON lines as ``rowpilot sim`` does.
 """
 
@@ -54,14 +54,11 @@ import sys
 import time
 from pathlib import Path
 
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # run as a script from anywhere
-
-from protocol.messages import VehicleKind
-from protocol.steering_can import HOST_TO_ECU_ID, fault_names
-from services.runtime.bus import Overflow, Publisher
-from services.runtime.errors import ConfigError
-from services.runtime.service import (
+from rowpilot.protocol.messages import VehicleKind
+from rowpilot.protocol.steering_can import HOST_TO_ECU_ID, fault_names
+from rowpilot.services.runtime.bus import Overflow, Publisher
+from rowpilot.services.runtime.errors import ConfigError
+from rowpilot.services.runtime.service import (
     EXIT_CONFIG,
     ServiceContext,
     add_common_arguments,
@@ -69,12 +66,12 @@ from services.runtime.service import (
     run_service,
     setup_logging,
 )
-from sim.assembly import SimSettings, WheeledAssembly
-from sim.main import MAX_CATCH_UP_S, announce, apply_controls, gnss_loop, publish_periodic
-from sim.ptys import PtyPort
-from sim.slcan_adapter import SlcanPtyAdapter
+from rowpilot.sim.assembly import SimSettings, WheeledAssembly
+from rowpilot.sim.main import MAX_CATCH_UP_S, announce, apply_controls, gnss_loop, publish_periodic
+from rowpilot.sim.ptys import PtyPort
+from rowpilot.sim.slcan_adapter import SlcanPtyAdapter
 
-log = logging.getLogger("ecu_harness")
+log = logging.getLogger(__name__)
 
 BUS_SUFFIX = "test/bus"
 CONTROL_SUFFIX = "test/control"
@@ -130,7 +127,7 @@ async def serve_history(ctx: ServiceContext, recorder: Recorder) -> None:
             ask = json.loads(req.payload)
             req.reply(recorder.lines(int(ask["from"]), int(ask["to"])))
         except (ValueError, TypeError, KeyError) as err:
-            log.warning("ecu_harness: bad history query %r: %s", req.payload[:80], err)
+            log.warning("bus_tap: bad history query %r: %s", req.payload[:80], err)
             req.reply(b"")
 
 
@@ -251,7 +248,7 @@ async def apply_test_controls(ctx: ServiceContext, assembly: TappedWheeled) -> N
                 raise ValueError("not a JSON object")
             assembly.apply_test_control(doc, ctx.clock())
         except (ValueError, TypeError) as err:
-            log.warning("ecu_harness: bad test/control %r: %s", sample.payload[:80], err)
+            log.warning("bus_tap: bad test/control %r: %s", sample.payload[:80], err)
 
 
 async def run_harness(ctx: ServiceContext, settings: SimSettings) -> None:
@@ -294,7 +291,7 @@ def _settings(args: argparse.Namespace, cfg) -> SimSettings:
 
 
 def _die_with_parent() -> None:
-    """As services/cli.py does for every service: SIGTERM when the process that
+    """As rowpilot/cli.py does for every service: SIGTERM when the process that
     started us (``ROWPILOT_PARENT_PID``) dies, so no harness outlives its test."""
     parent = os.environ.get("ROWPILOT_PARENT_PID")
     if not parent or not sys.platform.startswith("linux"):
@@ -319,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = resolve_config(args, default_kind=VehicleKind.WHEELED)
         if cfg.kind is not VehicleKind.WHEELED:
-            raise ConfigError(f"ecu_harness: vehicle {cfg.id} is {cfg.kind.value}, not wheeled")
+            raise ConfigError(f"bus_tap: vehicle {cfg.id} is {cfg.kind.value}, not wheeled")
         settings = _settings(args, cfg)
     except (ConfigError, ValueError) as err:
         setup_logging(args.log_level)

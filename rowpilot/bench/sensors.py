@@ -24,16 +24,16 @@ import tty
 
 import numpy as np
 
-from protocol import messages as m
-from protocol.geodesy import LocalFrame
-from protocol.keys import KeySpace, Signal
-from protocol.nmea import EpochAssembler, NmeaDecoder
-from services.bench.stats import summary
-from services.gnss.core import GnssCore, GnssParams
-from services.runtime.bus import ZenohBus
-from services.runtime.config import ZenohMode, ZenohSettings
-from services.runtime.zenoh_session import open_session
-from sim.gnss_emulator import GnssEmulator, GnssEmulatorParams, TrueAntenna
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.geodesy import LocalFrame
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.protocol.nmea import EpochAssembler, NmeaDecoder
+from rowpilot.bench.stats import summary
+from rowpilot.services.gnss.core import GnssCore, GnssParams
+from rowpilot.services.runtime.bus import ZenohBus
+from rowpilot.services.runtime.config import ZenohMode, ZenohSettings
+from rowpilot.services.runtime.zenoh_session import open_session
+from rowpilot.sim.gnss_emulator import GnssEmulator, GnssEmulatorParams, TrueAntenna
 
 KEYS = KeySpace("benchgnss")
 ORIGIN = (39.9, 116.3, 50.0)
@@ -87,7 +87,7 @@ async def run(args: argparse.Namespace) -> dict:
     tty.setraw(slave)
     path = os.ttyname(slave)
     bus = await ZenohBus.connect(ZenohSettings(connect=(endpoint,)))
-    proc = subprocess.Popen([sys.executable, "-m", "services", "gnss", "--vehicle", KEYS.vehicle, "--port", path,
+    proc = subprocess.Popen([sys.executable, "-m", "rowpilot", "gnss", "--vehicle", KEYS.vehicle, "--port", path,
                              "--connect", endpoint, "--log-level", "WARNING"], start_new_session=True)
     try:
         fixes = bus.subscribe(KEYS.key(Signal.GNSS_FIX), maxsize=100_000)

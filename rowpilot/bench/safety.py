@@ -2,7 +2,7 @@
 wheeled vehicle as real processes.
 
 Set-up (:class:`VehicleRig`): a Zenoh router in this process on a free loopback
-port; the wheeled simulator with a tap on its CAN bus (tests/support/ecu_harness.py:
+port; the wheeled simulator with a tap on its CAN bus (sim/bus_tap.py:
 the ECU emulator behind slcan on a pty, the GNSS and compass ptys, and a record
 of every 0x005 frame, 0x006 status, torque crossing and ECU mode change on
 ``rowpilot/<v>/test/bus``, all stamped with ``time.time()``); and ``gnss``,
@@ -11,7 +11,7 @@ of every 0x005 frame, 0x006 status, torque crossing and ECU mode change on
 from an operator's engage request on ``supervisor/engage`` with auto frames on
 the bus, and is timed to the first manual frame (Data[0] != 2) read off the bus.
 
-Figures (``n``, ``median``, ``p99``, ``max`` in ms, services/bench/stats.py):
+Figures (``n``, ``median``, ``p99``, ``max`` in ms, rowpilot/bench/stats.py):
 
 - ``torque_to_manual_ms``: the ECU's measured column torque crossing ±800 mV
   (the control tick that sampled it) -> the bridge's manual 0x005 on the bus.
@@ -64,20 +64,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
-from protocol import messages as m
-from protocol.errors import MessageDecodeError
-from protocol.keys import KeySpace, Signal
-from protocol.messages import Mode, VehicleKind
-from services.bench.stats import summary
-from services.demo.scenario import DemoScenario, vehicle_toml
-from services.navigator.mission import save_mission
-from services.runtime.bus import Overflow, Publisher, ZenohBus
-from services.runtime.config import SupervisorConfig, ZenohMode, ZenohSettings
-from services.runtime.zenoh_session import open_session
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.errors import MessageDecodeError
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.protocol.messages import Mode, VehicleKind
+from rowpilot.bench.stats import summary
+from rowpilot.demo.scenario import DemoScenario, vehicle_toml
+from rowpilot.services.navigator.mission import save_mission
+from rowpilot.services.runtime.bus import Overflow, Publisher, ZenohBus
+from rowpilot.services.runtime.config import SupervisorConfig, ZenohMode, ZenohSettings
+from rowpilot.services.runtime.zenoh_session import open_session
 
-REPO: Final = Path(__file__).resolve().parents[2]
-HARNESS: Final = REPO / "tests" / "support" / "ecu_harness.py"
-BUS_SUFFIX: Final = "test/bus"  # tests/support/ecu_harness.py
+HARNESS_MODULE: Final = "rowpilot.sim.bus_tap"
+BUS_SUFFIX: Final = "test/bus"  # sim/bus_tap.py
 CONTROL_SUFFIX: Final = "test/control"
 HISTORY_SUFFIX: Final = "test/bus_history"
 
@@ -426,11 +425,11 @@ class _Proc:
 
     def start(self, stdout: int | None = subprocess.DEVNULL) -> subprocess.Popen:
         # ROWPILOT_PARENT_PID: the child asks for SIGTERM when this process dies
-        # (services/cli.py), so a killed benchmark or test leaves nothing behind.
+        # (rowpilot/cli.py), so a killed benchmark or test leaves nothing behind.
         env = dict(os.environ, PYTHONUNBUFFERED="1", ROWPILOT_PARENT_PID=str(os.getpid()))
         with open(self.log_file, "ab") as err:
             self.popen = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=stdout, stderr=err, env=env,
-                                          start_new_session=True, cwd=REPO)
+                                          start_new_session=True, cwd=self.log_file.parent)
         return self.popen
 
     @property
@@ -527,9 +526,7 @@ class VehicleRig:
         sim_cfg.write_text(vehicle_toml(scenario, s.vehicle, self.endpoint,
                                         _PLACEHOLDER_DEVICES, str(self.event_log),
                                         str(mission_file)))
-        if not HARNESS.exists():
-            raise RuntimeError(f"{HARNESS} not found: rowpilot bench safety needs a source checkout")
-        harness = self._proc("sim", [sys.executable, str(HARNESS), "--config", str(sim_cfg), "--connect", self.endpoint,
+        harness = self._proc("sim", [sys.executable, "-m", HARNESS_MODULE, "--config", str(sim_cfg), "--connect", self.endpoint,
                                      "--seed", str(s.seed), "--speed-kmh", str(s.speed_kmh),
                                      "--start", f"0,{s.start_north_m},0", "--log-level", s.log_level])
         popen = harness.start(stdout=subprocess.PIPE)
@@ -538,7 +535,7 @@ class VehicleRig:
         self.config_file.write_text(vehicle_toml(scenario, s.vehicle, self.endpoint, self.devices,
                                                  str(self.event_log), str(mission_file)))
         for name in SERVICES:
-            self._proc(name, [sys.executable, "-m", "services", name, "--config", str(self.config_file),
+            self._proc(name, [sys.executable, "-m", "rowpilot", name, "--config", str(self.config_file),
                               "--log-level", s.log_level]).start()
         await self.health.wait(("sim", *SERVICES), True, 60.0)
 
@@ -604,7 +601,7 @@ class VehicleRig:
         self.publisher(self.keys.key(Signal.SIM_CONTROL)).send(control)
 
     def test_control(self, doc: dict[str, float | bool]) -> None:
-        """The harness's ``test/control`` (tests/support/ecu_harness.py)."""
+        """The harness's ``test/control`` (sim/bus_tap.py)."""
         self.publisher(f"{self.keys.prefix}/{CONTROL_SUFFIX}").put(json.dumps(doc).encode())
 
     def clear_faults(self) -> None:

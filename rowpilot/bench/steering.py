@@ -46,9 +46,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol import messages as m
-from protocol.keys import KeySpace, Signal
-from protocol.steering_can import (
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.protocol.steering_can import (
     ECU_TO_HOST_ID,
     HOST_TO_ECU_ID,
     RATE_CODE_MAX,
@@ -58,14 +58,14 @@ from protocol.steering_can import (
     encode_ecu_status,
     rate_code_to_radps,
 )
-from services.bench.stats import percentile, summary
-from services.runtime.bus import ZenohBus
-from services.runtime.config import ZenohMode, ZenohSettings
-from services.runtime.zenoh_session import open_session
-from sim import wheeled
-from sim.ecu import EcuFirmware
-from sim.ecu_runner import EcuSimulation, WheeledEcuPlant, ecu_params_for
-from sim.slcan_adapter import SlcanPtyAdapter
+from rowpilot.bench.stats import percentile, summary
+from rowpilot.services.runtime.bus import ZenohBus
+from rowpilot.services.runtime.config import ZenohMode, ZenohSettings
+from rowpilot.services.runtime.zenoh_session import open_session
+from rowpilot.sim import wheeled
+from rowpilot.sim.ecu import EcuFirmware
+from rowpilot.sim.ecu_runner import EcuSimulation, WheeledEcuPlant, ecu_params_for
+from rowpilot.sim.slcan_adapter import SlcanPtyAdapter
 
 KEYS = KeySpace("benchsteer")
 PUBLISH_PERIOD_S = 0.02  # supervisor/mode and steer/command at 50 Hz
@@ -177,7 +177,7 @@ class _SteeringBench:
         self.adapter.start()
         bus = await ZenohBus.connect(ZenohSettings(connect=(self.endpoint,)))
         bridge = subprocess.Popen(
-            [sys.executable, "-m", "services", "bridge-can", "--vehicle", KEYS.vehicle, "--connect", self.endpoint,
+            [sys.executable, "-m", "rowpilot", "bridge-can", "--vehicle", KEYS.vehicle, "--connect", self.endpoint,
              "--log-level", "WARNING", "--can-interface", "slcan", "--can-channel", self.adapter.slave_path,
              "--realtime-priority", str(self.args.realtime_priority)],
             start_new_session=True)

@@ -28,10 +28,10 @@ import multiprocessing
 import time
 from dataclasses import dataclass
 
-from protocol.messages import VehicleKind
-from services.navigator.controllers import CONTROLLERS, PaperPursuit
-from services.navigator.core import RowStats
-from sim.lockstep import LockstepSettings, RunResult, field_plan, orchard_plan, run_lockstep
+from rowpilot.protocol.messages import VehicleKind
+from rowpilot.services.navigator.controllers import CONTROLLERS, PaperPursuit
+from rowpilot.services.navigator.core import RowStats
+from rowpilot.sim.lockstep import LockstepSettings, RunResult, field_plan, orchard_plan, run_lockstep
 
 TRACKED_SPEEDS_KMH = (1.0, 2.0, 3.0, 4.0)
 WHEELED_SPEEDS_KMH = (4.0, 8.0, 12.0)

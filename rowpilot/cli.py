@@ -14,7 +14,7 @@ import importlib.util
 import sys
 from dataclasses import dataclass
 
-from services.runtime.service import add_common_arguments
+from rowpilot.services.runtime.service import add_common_arguments
 
 EXIT_NOT_BUILT = 2
 
@@ -28,23 +28,23 @@ class Command:
 
 
 COMMANDS: tuple[Command, ...] = (
-    Command("gnss", "services.gnss.main", "GNSS NMEA reader: publishes gnss/fix and gnss/heading", 3),
-    Command("compass", "services.compass.main", "compass reader (PNI TCM or NMEA): publishes compass/attitude", 3),
-    Command("navigator", "services.navigator.main", "path plans and path tracking: nav/state, nav/steer_request", 5),
-    Command("steering", "services.steering.main", "steering controller: steer/command at 50 Hz", 6),
-    Command("bridge-can", "bridge.can_bridge", "Zenoh <-> CAN bridge to the wheeled steering ECU (0x005/0x006)", 6),
-    Command("bridge-serial", "bridge.serial_bridge", "Zenoh <-> RS232 bridge to the tracked steering controller", 6),
-    Command("supervisor", "services.supervisor.main", "mode switching and safety rules: supervisor/mode", 7),
-    Command("router", "services.router", "Zenoh router for the vehicle IPC", 2),
-    Command("sim", "sim.main", "real-time simulator: emulated devices on ptys and slcan", 4),
-    Command("record", "services.recorder.record", "record rowpilot/** into MCAP", 9),
-    Command("replay", "services.recorder.replay", "replay an MCAP recording onto Zenoh", 9),
-    Command("report", "services.recorder.report", "paper-style report from an MCAP recording", 9),
-    Command("monitor", "services.monitor.main", "live terminal dashboard of a vehicle", 9),
-    Command("calibrate", "services.steering.calibrate", "wheel-angle sensor calibration procedure", 6),
-    Command("bench", "services.bench.main", "benchmarks (sensors, tracking, steering, safety)", 2),
-    Command("demo", "services.demo.main", "simulated mission on the embedded default", 8),
-    Command("up", "services.launcher.main", "launch the services a vehicle config names", 8),
+    Command("gnss", "rowpilot.services.gnss.main", "GNSS NMEA reader: publishes gnss/fix and gnss/heading", 3),
+    Command("compass", "rowpilot.services.compass.main", "compass reader (PNI TCM or NMEA): publishes compass/attitude", 3),
+    Command("navigator", "rowpilot.services.navigator.main", "path plans and path tracking: nav/state, nav/steer_request", 5),
+    Command("steering", "rowpilot.services.steering.main", "steering controller: steer/command at 50 Hz", 6),
+    Command("bridge-can", "rowpilot.bridge.can_bridge", "Zenoh <-> CAN bridge to the wheeled steering ECU (0x005/0x006)", 6),
+    Command("bridge-serial", "rowpilot.bridge.serial_bridge", "Zenoh <-> RS232 bridge to the tracked steering controller", 6),
+    Command("supervisor", "rowpilot.services.supervisor.main", "mode switching and safety rules: supervisor/mode", 7),
+    Command("router", "rowpilot.services.router", "Zenoh router for the vehicle IPC", 2),
+    Command("sim", "rowpilot.sim.main", "real-time simulator: emulated devices on ptys and slcan", 4),
+    Command("record", "rowpilot.services.recorder.record", "record rowpilot/** into MCAP", 9),
+    Command("replay", "rowpilot.services.recorder.replay", "replay an MCAP recording onto Zenoh", 9),
+    Command("report", "rowpilot.services.recorder.report", "paper-style report from an MCAP recording", 9),
+    Command("monitor", "rowpilot.services.monitor.main", "live terminal dashboard of a vehicle", 9),
+    Command("calibrate", "rowpilot.services.steering.calibrate", "wheel-angle sensor calibration procedure", 6),
+    Command("bench", "rowpilot.bench.main", "benchmarks (sensors, tracking, steering, safety)", 2),
+    Command("demo", "rowpilot.demo.main", "simulated mission on the embedded default", 8),
+    Command("up", "rowpilot.services.launcher.main", "launch the services a vehicle config names", 8),
 )
 
 

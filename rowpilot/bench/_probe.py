@@ -4,7 +4,7 @@ import argparse
 import asyncio
 import sys
 
-from services.runtime.service import add_common_arguments, run_service
+from rowpilot.services.runtime.service import add_common_arguments, run_service
 
 
 async def _main(ctx):

@@ -23,17 +23,17 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from protocol import messages as m
-from protocol.errors import MessageDecodeError
-from protocol.keys import KeySpace, Signal, parse_key
-from protocol.messages import Mode, VehicleKind
-from services.demo.scenario import DemoScenario, vehicle_toml
-from services.launcher.core import RestartPolicy
-from services.launcher.procs import ChildSpec, Supervisor
-from services.navigator.mission import save_mission
-from services.runtime.bus import Overflow, ZenohBus
-from services.runtime.config import DEFAULT_ROUTER_ENDPOINT, ZenohSettings
-from services.runtime.service import setup_logging
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.errors import MessageDecodeError
+from rowpilot.protocol.keys import KeySpace, Signal, parse_key
+from rowpilot.protocol.messages import Mode, VehicleKind
+from rowpilot.demo.scenario import DemoScenario, vehicle_toml
+from rowpilot.services.launcher.core import RestartPolicy
+from rowpilot.services.launcher.procs import ChildSpec, Supervisor
+from rowpilot.services.navigator.mission import save_mission
+from rowpilot.services.runtime.bus import Overflow, ZenohBus
+from rowpilot.services.runtime.config import DEFAULT_ROUTER_ENDPOINT, ZenohSettings
+from rowpilot.services.runtime.service import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -356,7 +356,7 @@ async def _operate(args, bus: ZenohBus, keys: KeySpace, scenario: DemoScenario, 
     await _engage(bus, keys, Mode.MANUAL)
     # The report comes from the recording, so `rowpilot report demo.mcap` agrees with it.
     await sup.child("record").stop()
-    from services.recorder.report import report_recording
+    from rowpilot.services.recorder.report import report_recording
 
     summary = report_recording(out / "demo.mcap", out, vehicle=keys.vehicle)
     doc = json.loads(summary.json.read_text())

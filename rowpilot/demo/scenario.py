@@ -12,10 +12,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from protocol.geodesy import LocalFrame
-from protocol.messages import VehicleKind
-from services.navigator.mission import Mission, mission_from_plan
-from services.navigator.plans import PlanParams, Side, plan_field
+from rowpilot.protocol.geodesy import LocalFrame
+from rowpilot.protocol.messages import VehicleKind
+from rowpilot.services.navigator.mission import Mission, mission_from_plan
+from rowpilot.services.navigator.plans import PlanParams, Side, plan_field
 
 ORIGIN = (39.9, 116.3, 50.0)  # local frame origin of the demo (shared by the sim and the gnss service)
 
