@@ -1,12 +1,15 @@
 """Byte codec for the wheeled steering ECU's CAN frames (0x005 host->ECU, 0x006 ECU->host).
 
-Spec: /work/shared/spec/wheeled-steering.md, "CAN protocol" (Yang et al., Trans. CSAM
+Spec: docs/paper-wheeled-steering.md, "CAN protocol" (Yang et al., Trans. CSAM
 2020, 51(8)). Standard 11-bit frames, 500 kbit/s, 50 Hz both ways, 8 data bytes.
 
 Frame 0x005 follows the paper's byte table plus the spec's **Decisions** (the paper
 gives no byte encoding): Data[0] mode, Data[1..4] reserved (zero), Data[5..6] target
 wheel angle as big-endian uint16 raw = round((angle_deg + 40) / 0.1) (0..800),
 Data[7] angular-speed code 1..255 mapped linearly onto 0.157..0.576 rad/s.
+:class:`HostCommand` keeps the raw code (``rate_code``; ``rate_radps`` converts); the
+DBC's signal ``TargetRate`` gives the same bits in rad/s, factor (0.576 - 0.157) / 254
+and offset 0.157 minus one step, so cantools and :func:`rate_code_to_radps` agree.
 
 Frame 0x006 is not in the paper; rowpilot defines it (see docs/protocol-can.md and
 protocol/steering_ecu.dbc, which describe the same bits):

@@ -1,9 +1,12 @@
 """The wheeled steering ECU's CAN codec (protocol/steering_can.py) against its DBC.
 
-Spec: /work/shared/spec/wheeled-steering.md, "CAN protocol" and its Decisions.
+Spec: docs/paper-wheeled-steering.md, "CAN protocol" and its Decisions.
 cantools reading protocol/steering_ecu.dbc is the independent reference: every field
 of both frames is swept over its full range in both directions (ours -> cantools,
-cantools -> ours), so the DBC and the codec cannot drift apart.
+cantools -> ours), so the DBC and the codec cannot drift apart. The DBC carries the
+0x005 angular speed in rad/s (TargetRate, factor and offset); the codec keeps the raw
+code n in HostCommand.rate_code, so cantools' rad/s is compared with the codec's own
+rate_code_to_radps(n), and cantools encoding that rad/s must give back exactly n.
 """
 
 from __future__ import annotations
@@ -88,14 +91,14 @@ def command_signals(cmd: HostCommand) -> dict[str, float]:
     return {
         "HostMode": int(cmd.mode),
         "TargetWheelAngle": cmd.target_angle_deg,
-        "TargetRateCode": cmd.rate_code,
+        "TargetRate": cmd.rate_radps,
     }
 
 
 def assert_command_matches(signals: dict, cmd: HostCommand) -> None:
     assert signals["HostMode"] == int(cmd.mode)
     assert signals["TargetWheelAngle"] == pytest.approx(cmd.target_angle_deg, abs=TOL)
-    assert signals["TargetRateCode"] == cmd.rate_code
+    assert signals["TargetRate"] == pytest.approx(cmd.rate_radps, abs=TOL)
 
 
 def status_signals(status: EcuStatus) -> dict[str, float]:
@@ -180,6 +183,10 @@ def test_dbc_describes_both_frames(db, msg5, msg6):
     angle = msg5.get_signal_by_name("TargetWheelAngle")
     assert (angle.scale, angle.offset, angle.minimum, angle.maximum) == (0.1, -40, -40, 40)
     assert msg5.get_signal_by_name("HostMode").choices == {0: "MANUAL", 2: "AUTO"}
+    rate = msg5.get_signal_by_name("TargetRate")
+    assert (rate.minimum, rate.maximum, rate.unit) == (0.157, 0.576, "rad/s")
+    assert rate.scale == pytest.approx((0.576 - 0.157) / 254, rel=1e-15)
+    assert rate.offset == pytest.approx(0.157 - (0.576 - 0.157) / 254, rel=1e-15)
     assert msg6.get_signal_by_name("EcuMode").choices == {0: "MANUAL", 2: "AUTO", 3: "FAULT"}
 
 
@@ -191,8 +198,8 @@ def test_acceptance_auto_centre_fastest(msg5):
     signals = msg5.decode(data)
     assert signals["HostMode"] == "AUTO"
     assert signals["TargetWheelAngle"] == pytest.approx(0.0, abs=TOL)
-    assert signals["TargetRateCode"] == 255
-    assert rate_code_to_radps(signals["TargetRateCode"]) == pytest.approx(0.576, abs=1e-12)
+    assert signals["TargetRate"] == pytest.approx(0.576, abs=1e-12)  # rad/s
+    assert msg5.decode(data, scaling=False)["TargetRate"] == 255
 
     cmd = decode_host_command(data)
     assert cmd == HostCommand(EcuMode.AUTO, 0.0, 255)
@@ -205,7 +212,8 @@ def test_acceptance_manual_full_right_slowest(msg5):
     signals = msg5.decode(data)
     assert signals["HostMode"] == "MANUAL"
     assert signals["TargetWheelAngle"] == pytest.approx(-40.0, abs=TOL)
-    assert rate_code_to_radps(signals["TargetRateCode"]) == pytest.approx(0.157, abs=1e-12)
+    assert signals["TargetRate"] == pytest.approx(0.157, abs=1e-12)  # rad/s
+    assert msg5.decode(data, scaling=False)["TargetRate"] == 1
 
     cmd = decode_host_command(data)
     assert cmd == HostCommand(EcuMode.MANUAL, -40.0, 1)
@@ -295,8 +303,10 @@ def test_0x005_every_rate_code_agrees_with_cantools(msg5, mode):
         cmd = HostCommand(mode, 0.0, code)
         ours = encode_host_command(cmd)
         assert ours[7] == code
-        assert_command_matches(msg5.decode(ours, decode_choices=False), cmd)
-        theirs = msg5.encode(command_signals(cmd))
+        assert msg5.decode(ours, scaling=False)["TargetRate"] == code
+        assert_command_matches(msg5.decode(ours, decode_choices=False), cmd)  # rad/s
+        theirs = msg5.encode(command_signals(cmd))  # the codec's rad/s -> cantools raw
+        assert theirs[7] == code
         assert theirs == ours
         assert decode_host_command(theirs) == cmd
 
@@ -305,7 +315,7 @@ def test_0x005_every_rate_code_agrees_with_cantools(msg5, mode):
 @given(st.binary(min_size=8, max_size=8))
 def test_0x005_any_frame_we_accept_cantools_reads_the_same(msg5, data):
     raw = msg5.decode(data, decode_choices=False, scaling=False)
-    valid = raw["HostMode"] in (0, 2) and raw["TargetWheelAngle"] <= 800 and raw["TargetRateCode"] >= 1
+    valid = raw["HostMode"] in (0, 2) and raw["TargetWheelAngle"] <= 800 and raw["TargetRate"] >= 1
     if not valid:
         with pytest.raises(CanCodecError):
             decode_host_command(data)
