@@ -46,6 +46,7 @@ from pynmeagps.exceptions import (
 from pynmeagps.nmeatypes_core import CH, DE, DT, GET, IN, LA, LAD, LN, LND, ST, TM, VALNONE
 from pynmeagps.nmeatypes_get import NMEA_PAYLOADS_GET
 
+from rowpilot.protocol.angles import wrap_heading_deg
 from rowpilot.protocol.errors import NmeaError
 from rowpilot.protocol.messages import GgaFixQuality
 
@@ -238,13 +239,13 @@ class HdgMessage:
 
     @property
     def magnetic_heading_deg(self) -> float:
-        return _wrap_360(self.sensor_heading_deg + (self.deviation_deg or 0.0))
+        return wrap_heading_deg(self.sensor_heading_deg + (self.deviation_deg or 0.0))
 
     @property
     def true_heading_deg(self) -> float | None:
         if self.variation_deg is None:
             return None
-        return _wrap_360(self.magnetic_heading_deg + self.variation_deg)
+        return wrap_heading_deg(self.magnetic_heading_deg + self.variation_deg)
 
 
 @dataclass(frozen=True, slots=True)
@@ -558,9 +559,6 @@ class _Fields:
         return self.text(name) or None
 
 
-def _wrap_360(angle_deg: float) -> float:
-    wrapped = angle_deg % 360.0
-    return 0.0 if wrapped == 360.0 else wrapped
 
 
 def _check_range(what: str, name: str, value: float | None, lo: float, hi: float) -> None:
@@ -572,7 +570,7 @@ def _angle_360(f: _Fields, name: str) -> float | None:
     """A heading/course field: 0..360 accepted, returned in [0, 360)."""
     value = f.number(name)
     _check_range(f.what, name, value, 0.0, 360.0)
-    return None if value is None else _wrap_360(value)
+    return None if value is None else wrap_heading_deg(value)
 
 
 def _non_negative(f: _Fields, name: str) -> float | None:
@@ -761,7 +759,7 @@ def _decode_avr(f: _Fields) -> AvrMessage:
         raise NmeaRangeError(f"{f.what}: GPS quality {code} not in 0..4")
     return AvrMessage(
         utc_time=f.time("utctime"),
-        yaw_deg=None if yaw is None else _wrap_360(yaw),
+        yaw_deg=None if yaw is None else wrap_heading_deg(yaw),
         tilt_deg=tilt,
         roll_deg=roll,
         baseline_m=_non_negative(f, "range"),

@@ -77,7 +77,7 @@ from rowpilot.services.steering.core import (
     tracked_params_from_config,
     wheeled_params_from_config,
 )
-from rowpilot.services.steering.heading_pid import wrap_deg
+from rowpilot.protocol.angles import wrap_deg
 from rowpilot.sim import tracked, wheeled
 from rowpilot.sim.assembly import SimSettings, antenna_position
 from rowpilot.sim.compass_emulator import TcmEmulatorParams

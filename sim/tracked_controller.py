@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 
 from rowpilot.protocol import steering_serial as rs
 from rowpilot.protocol.messages import ValveDirection
-from rowpilot.services.steering.heading_pid import HeadingPid, HeadingPidParams, wrap_heading_deg
+from rowpilot.protocol.angles import wrap_heading_deg
+from rowpilot.services.steering.heading_pid import HeadingPid, HeadingPidParams
 
 
 @dataclass(frozen=True)

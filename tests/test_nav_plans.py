@@ -21,7 +21,8 @@ from rowpilot.services.navigator.mission import (
     mission_to_json,
     save_mission,
 )
-from rowpilot.services.navigator.paths import ArcSegment, Segment, SegmentKind, heading_to_math_rad, wrap_deg
+from rowpilot.protocol.angles import heading_to_math_rad, wrap_deg
+from rowpilot.services.navigator.paths import ArcSegment, Segment, SegmentKind
 from rowpilot.services.navigator.plans import (
     PlanError,
     PlanParams,

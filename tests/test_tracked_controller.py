@@ -5,7 +5,7 @@ import pytest
 
 from rowpilot.protocol import steering_serial as rs
 from rowpilot.protocol.messages import ValveDirection
-from rowpilot.services.steering.heading_pid import heading_error_left_deg
+from rowpilot.protocol.angles import heading_error_left_deg
 from rowpilot.sim import tracked
 from rowpilot.sim.tracked_controller import TrackedControllerEmulator, TrackedControllerParams
 

@@ -13,13 +13,11 @@ import enum
 from dataclasses import dataclass, field
 
 from rowpilot.protocol import compass_tcm as tcm
+from rowpilot.protocol.angles import wrap_heading_deg
 from rowpilot.protocol.messages import CompassAttitude
 from rowpilot.protocol.nmea import HdgMessage, HdtMessage
 
 
-def wrap_360(angle_deg: float) -> float:
-    wrapped = angle_deg % 360.0
-    return 0.0 if wrapped >= 360.0 else wrapped
 
 
 @dataclass(frozen=True)
@@ -30,7 +28,7 @@ class AttitudeParams:
 
 def attitude_from_tcm(data: tcm.CompassData, params: AttitudeParams, stamp: float) -> CompassAttitude:
     """A TCM kDataResp (magnetic heading) as a corrected compass/attitude."""
-    heading = wrap_360(data.heading_deg + params.mount_offset_deg + params.declination_deg)
+    heading = wrap_heading_deg(data.heading_deg + params.mount_offset_deg + params.declination_deg)
     return CompassAttitude(
         stamp=stamp, heading_deg=heading, pitch_deg=data.pitch_deg, roll_deg=data.roll_deg,
         reference="true", declination_deg=params.declination_deg, mount_offset_deg=params.mount_offset_deg,
@@ -41,15 +39,15 @@ def attitude_from_tcm(data: tcm.CompassData, params: AttitudeParams, stamp: floa
 def attitude_from_nmea(msg: HdtMessage | HdgMessage, params: AttitudeParams, stamp: float) -> CompassAttitude:
     """An NMEA heading sentence as a corrected compass/attitude (no pitch/roll)."""
     if isinstance(msg, HdtMessage):
-        return CompassAttitude(stamp=stamp, heading_deg=wrap_360(msg.heading_deg + params.mount_offset_deg),
+        return CompassAttitude(stamp=stamp, heading_deg=wrap_heading_deg(msg.heading_deg + params.mount_offset_deg),
                                reference="true", declination_deg=0.0, mount_offset_deg=params.mount_offset_deg,
                                source="nmea-hdt")
     true_heading = msg.true_heading_deg
     if true_heading is not None:  # the device's own variation field wins over the config
-        return CompassAttitude(stamp=stamp, heading_deg=wrap_360(true_heading + params.mount_offset_deg),
+        return CompassAttitude(stamp=stamp, heading_deg=wrap_heading_deg(true_heading + params.mount_offset_deg),
                                reference="true", declination_deg=msg.variation_deg or 0.0,
                                mount_offset_deg=params.mount_offset_deg, source="nmea-hdg")
-    heading = wrap_360(msg.magnetic_heading_deg + params.mount_offset_deg + params.declination_deg)
+    heading = wrap_heading_deg(msg.magnetic_heading_deg + params.mount_offset_deg + params.declination_deg)
     return CompassAttitude(stamp=stamp, heading_deg=heading, reference="true",
                            declination_deg=params.declination_deg, mount_offset_deg=params.mount_offset_deg,
                            source="nmea-hdg")

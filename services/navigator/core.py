@@ -28,7 +28,8 @@ from types import MappingProxyType
 
 from rowpilot.protocol.messages import GgaFixQuality, NavEvent, NavEventKind, NavState, SteerRequest, VehicleKind
 from rowpilot.services.navigator.controllers import Controller, TrackingInput
-from rowpilot.services.navigator.paths import Path, PathError, PathProjection, SegmentKind, heading_to_math_rad, wrap_deg
+from rowpilot.protocol.angles import heading_to_math_rad, wrap_deg
+from rowpilot.services.navigator.paths import Path, PathError, PathProjection, SegmentKind
 from rowpilot.services.runtime.config import AntennaConfig, NavigatorConfig
 
 __all__ = [

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path as FilePath
 from typing import Any, TypeAlias
 
+from rowpilot.protocol.angles import TWO_PI, heading_to_math_rad, math_rad_to_heading_deg, wrap_deg, wrap_rad
 from rowpilot.protocol.geodesy import LocalFrame
 from rowpilot.services.runtime.errors import ServiceError
 
@@ -57,7 +58,6 @@ __all__ = [
 ]
 
 _MIN_LENGTH_M = 1e-6  # shorter segments are degenerate (duplicate waypoints)
-TWO_PI = 2.0 * math.pi
 
 
 class PathError(ServiceError):
@@ -71,29 +71,6 @@ class SegmentKind(str, enum.Enum):
 
 
 # -- angles -------------------------------------------------------------------------
-
-
-def heading_to_math_rad(heading_deg: float) -> float:
-    """Compass heading (deg clockwise from north) -> math angle (rad CCW from east)."""
-    return math.radians(90.0 - heading_deg)
-
-
-def math_rad_to_heading_deg(angle_rad: float) -> float:
-    """Math angle (rad CCW from east) -> compass heading in [0, 360)."""
-    heading = (90.0 - math.degrees(angle_rad)) % 360.0
-    return 0.0 if heading >= 360.0 else heading  # -1e-15 % 360 rounds to 360.0
-
-
-def wrap_rad(angle_rad: float) -> float:
-    """Angle folded into (-pi, pi]."""
-    wrapped = math.remainder(angle_rad, TWO_PI)
-    return math.pi if wrapped == -math.pi else wrapped
-
-
-def wrap_deg(angle_deg: float) -> float:
-    """Angle folded into (-180, 180]."""
-    wrapped = math.remainder(angle_deg, 360.0)
-    return 180.0 if wrapped == -180.0 else wrapped
 
 
 # -- segments -----------------------------------------------------------------------

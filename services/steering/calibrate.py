@@ -22,6 +22,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from rowpilot.protocol.angles import wrap_deg
 from rowpilot.protocol import messages as m
 from rowpilot.protocol.errors import MessageDecodeError
 from rowpilot.protocol.keys import Signal, parse_key
@@ -70,7 +71,7 @@ def _heading_change_deg(pts: list[Sample], spacing_m: float = 1.0) -> float:
             continue
         bearing = math.degrees(math.atan2(de, dn))  # clockwise from north
         if prev is not None:
-            total -= (bearing - prev + 180.0) % 360.0 - 180.0
+            total -= wrap_deg(bearing - prev)
         prev = bearing
         anchor = b
     return total

@@ -51,7 +51,8 @@ from rowpilot.services.steering.ackermann import (
     bicycle_from_right_wheel,
     right_wheel_from_bicycle,
 )
-from rowpilot.services.steering.heading_pid import HeadingPid, HeadingPidParams, ValveOutput, wrap_heading_deg
+from rowpilot.protocol.angles import wrap_heading_deg
+from rowpilot.services.steering.heading_pid import HeadingPid, HeadingPidParams, ValveOutput
 
 __all__ = [
     "ActuatorMonitor",

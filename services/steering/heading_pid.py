@@ -56,6 +56,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from rowpilot.protocol.angles import heading_error_left_deg, wrap_deg, wrap_heading_deg
 from rowpilot.protocol.messages import ValveDirection
 
 __all__ = [
@@ -68,26 +69,6 @@ __all__ = [
 ]
 
 
-def wrap_deg(angle_deg: float) -> float:
-    """An angle folded into (-180, 180] (e.g. 358 -> -2, -180 -> 180)."""
-    if not math.isfinite(angle_deg):
-        raise ValueError(f"angle must be finite, got {angle_deg!r}")
-    folded = angle_deg % 360.0  # [0, 360] (360.0 only by rounding of a tiny negative)
-    return folded - 360.0 if folded > 180.0 else folded
-
-
-def wrap_heading_deg(heading_deg: float) -> float:
-    """A heading folded into [0, 360) (the range messages accept)."""
-    if not math.isfinite(heading_deg):
-        raise ValueError(f"heading must be finite, got {heading_deg!r}")
-    folded = heading_deg % 360.0
-    return 0.0 if folded >= 360.0 else folded  # -1e-20 % 360 == 360.0 in floating point
-
-
-def heading_error_left_deg(target_heading_deg: float, measured_heading_deg: float) -> float:
-    """Signed heading error, positive when the target is LEFT (counter-clockwise) of the
-    measured heading, in (-180, 180]. Target 350, measured 0 -> +10 (turn left)."""
-    return wrap_deg(measured_heading_deg - target_heading_deg)
 
 
 @dataclass(frozen=True)
