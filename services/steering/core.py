@@ -33,8 +33,6 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Final
 
-import numpy as np
-
 from rowpilot.protocol.messages import Mode, SteerCommand, SteerRequest, VehicleKind
 from rowpilot.protocol.steering_can import (
     ANGLE_MAX_DEG,
@@ -244,6 +242,8 @@ def fit_circle(points_en_m: Sequence[tuple[float, float]]) -> Circle:
     """
     if len(points_en_m) < 3:
         raise WasCalibrationError(f"need at least 3 points for a circle, got {len(points_en_m)}")
+    import numpy as np  # the calibration tool's only: the steering service never loads numpy
+
     xy = np.asarray(points_en_m, dtype=float)
     mean = xy.mean(axis=0)
     x, y = (xy - mean).T
