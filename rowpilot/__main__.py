@@ -1,4 +1,4 @@
-"""``python -m services`` is ``rowpilot``."""
+"""``python -m rowpilot`` is ``rowpilot``."""
 
 import sys
 

@@ -1,22 +1,18 @@
 """The ``rowpilot`` command: one sub-command per service and tool.
 
 Each sub-command lives in its own module exposing ``add_arguments(parser)`` and
-``run(args) -> int``; modules are imported only when their command runs (so
-``rowpilot --help`` is quick). A command whose module has not landed yet says so
-and exits 2: it never pretends to work.
+``run(args) -> int``. The command table below is static: ``rowpilot --help``
+lists it without importing any command's module, and ``rowpilot NAME ...``
+imports NAME's module only (so a vehicle service never loads the simulator,
+the dashboard or the recorder's libraries just to parse its arguments).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import sys
 from dataclasses import dataclass
-
-from rowpilot.services.runtime.service import add_common_arguments
-
-EXIT_NOT_BUILT = 2
 
 
 @dataclass(frozen=True)
@@ -24,52 +20,55 @@ class Command:
     name: str
     module: str
     summary: str
-    issue: int
 
 
 COMMANDS: tuple[Command, ...] = (
-    Command("gnss", "rowpilot.services.gnss.main", "GNSS NMEA reader: publishes gnss/fix and gnss/heading", 3),
-    Command("compass", "rowpilot.services.compass.main", "compass reader (PNI TCM or NMEA): publishes compass/attitude", 3),
-    Command("navigator", "rowpilot.services.navigator.main", "path plans and path tracking: nav/state, nav/steer_request", 5),
-    Command("steering", "rowpilot.services.steering.main", "steering controller: steer/command at 50 Hz", 6),
-    Command("bridge-can", "rowpilot.bridge.can_bridge", "Zenoh <-> CAN bridge to the wheeled steering ECU (0x005/0x006)", 6),
-    Command("bridge-serial", "rowpilot.bridge.serial_bridge", "Zenoh <-> RS232 bridge to the tracked steering controller", 6),
-    Command("supervisor", "rowpilot.services.supervisor.main", "mode switching and safety rules: supervisor/mode", 7),
-    Command("router", "rowpilot.services.router", "Zenoh router for the vehicle IPC", 2),
-    Command("sim", "rowpilot.sim.main", "real-time simulator: emulated devices on ptys and slcan", 4),
-    Command("record", "rowpilot.services.recorder.record", "record rowpilot/** into MCAP", 9),
-    Command("replay", "rowpilot.services.recorder.replay", "replay an MCAP recording onto Zenoh", 9),
-    Command("report", "rowpilot.services.recorder.report", "paper-style report from an MCAP recording", 9),
-    Command("monitor", "rowpilot.services.monitor.main", "live terminal dashboard of a vehicle", 9),
-    Command("calibrate", "rowpilot.services.steering.calibrate", "wheel-angle sensor calibration procedure", 6),
-    Command("bench", "rowpilot.bench.main", "benchmarks (sensors, tracking, steering, safety)", 2),
-    Command("demo", "rowpilot.demo.main", "simulated mission on the embedded default", 8),
-    Command("up", "rowpilot.services.launcher.main", "launch the services a vehicle config names", 8),
+    Command("gnss", "rowpilot.services.gnss.main", "GNSS NMEA reader: publishes gnss/fix and gnss/heading"),
+    Command("compass", "rowpilot.services.compass.main", "compass reader (PNI TCM or NMEA): publishes compass/attitude"),
+    Command("navigator", "rowpilot.services.navigator.main", "path plans and path tracking: nav/state, nav/steer_request"),
+    Command("steering", "rowpilot.services.steering.main", "steering controller: steer/command at 50 Hz"),
+    Command("bridge-can", "rowpilot.bridge.can_bridge", "Zenoh <-> CAN bridge to the wheeled steering ECU (0x005/0x006)"),
+    Command("bridge-serial", "rowpilot.bridge.serial_bridge", "Zenoh <-> RS232 bridge to the tracked steering controller"),
+    Command("supervisor", "rowpilot.services.supervisor.main", "mode switching and safety rules: supervisor/mode"),
+    Command("router", "rowpilot.services.router", "Zenoh router for the vehicle IPC"),
+    Command("sim", "rowpilot.sim.main", "real-time simulator: emulated devices on ptys and slcan"),
+    Command("record", "rowpilot.services.recorder.record", "record rowpilot/** into MCAP"),
+    Command("replay", "rowpilot.services.recorder.replay", "replay an MCAP recording onto Zenoh"),
+    Command("report", "rowpilot.services.recorder.report", "paper-style report from an MCAP recording"),
+    Command("monitor", "rowpilot.services.monitor.main", "live terminal dashboard of a vehicle"),
+    Command("calibrate", "rowpilot.services.steering.calibrate", "wheel-angle sensor calibration procedure"),
+    Command("bench", "rowpilot.bench.main", "benchmarks (sensors, tracking, steering, safety, footprint)"),
+    Command("demo", "rowpilot.demo.main", "simulated mission on the embedded default"),
+    Command("up", "rowpilot.services.launcher.main", "launch the services a vehicle config names"),
 )
+BY_NAME: dict[str, Command] = {c.name: c for c in COMMANDS}
 
 
-def _built(cmd: Command) -> bool:
-    try:
-        return importlib.util.find_spec(cmd.module) is not None
-    except ModuleNotFoundError:
-        return False
-
-
-def build_parser() -> argparse.ArgumentParser:
+def _parser(built: tuple[str, ...]) -> argparse.ArgumentParser:
+    """The ``rowpilot`` parser with every command listed; the sub-parsers of the
+    commands in ``built`` are complete (their modules imported), the others are
+    names and summaries only."""
     parser = argparse.ArgumentParser(
         prog="rowpilot",
         description="rowpilot: open auto-steering and navigation for farm vehicles.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for cmd in COMMANDS:
-        built = _built(cmd)
-        summary = cmd.summary if built else f"{cmd.summary} [not built yet: issue #{cmd.issue}]"
-        p = sub.add_parser(cmd.name, help=summary, description=summary)
-        add_common_arguments(p)
-        if built:
+        p = sub.add_parser(cmd.name, help=cmd.summary, description=cmd.summary)
+        p.set_defaults(_command=cmd)
+        if cmd.name in built:
+            from rowpilot.services.runtime.service import add_common_arguments
+
+            add_common_arguments(p)
             importlib.import_module(cmd.module).add_arguments(p)
-        p.set_defaults(_command=cmd, _built=built)
     return parser
+
+
+def build_parser(names: tuple[str, ...] | None = None) -> argparse.ArgumentParser:
+    """The parser with the commands in ``names`` (default: all of them) complete.
+    Building all imports every command's module: for tests and tools that check
+    command lines, not for starting a service (``main`` builds only its own)."""
+    return _parser(tuple(BY_NAME) if names is None else names)
 
 
 def _die_with_parent() -> None:
@@ -94,12 +93,11 @@ def _die_with_parent() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     _die_with_parent()
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # The top level has no option but --help, so the command is the first word.
+    name = argv[0] if argv and argv[0] in BY_NAME else None
+    args = _parser((name,) if name else ()).parse_args(argv)
     cmd: Command = args._command
-    if not args._built:
-        print(f"rowpilot {cmd.name}: not built yet (tracked in issue #{cmd.issue}).", file=sys.stderr)
-        return EXIT_NOT_BUILT
     return int(importlib.import_module(cmd.module).run(args))
 
 

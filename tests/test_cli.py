@@ -27,19 +27,66 @@ def test_each_subcommand_help(name, capsys):
 
 
 def test_common_options_parse_and_repeat():
-    args = build_parser().parse_args(["router", "--vehicle", "v1", "--connect", "tcp/127.0.0.1:1",
+    args = build_parser(("router",)).parse_args(["router", "--vehicle", "v1", "--connect", "tcp/127.0.0.1:1",
                                       "--connect", "tcp/127.0.0.1:2", "--listen", "tcp/127.0.0.1:3"])
     assert args.connect == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]
     assert args.listen == ["tcp/127.0.0.1:3"]
 
 
-def test_unbuilt_command_says_so_and_fails(capsys, monkeypatch):
-    import rowpilot.cli as cli
+VEHICLE_SERVICES = ("router", "gnss", "compass", "navigator", "steering", "bridge-can", "bridge-serial",
+                    "supervisor")
+# What a vehicle service has no use for: tools' and the simulator's libraries.
+NOT_FOR_SERVICES = ("numpy", "matplotlib", "rich", "mcap", "zstandard", "lz4", "cantools", "rowpilot.sim",
+                    "rowpilot.bench", "rowpilot.demo", "rowpilot.services.recorder", "rowpilot.services.monitor")
 
-    fake = cli.Command("gnss", "rowpilot.services.does_not_exist", "x", 99)
-    monkeypatch.setattr(cli, "COMMANDS", (fake,))
-    assert cli.main(["gnss"]) == cli.EXIT_NOT_BUILT
-    assert "not built yet" in capsys.readouterr().err
+
+def _modules_after(argv: list[str]) -> set[str]:
+    """The modules loaded by ``rowpilot ARGV`` (in a fresh interpreter) once it has parsed ARGV."""
+    code = ("import contextlib, io, sys\n"
+            "import rowpilot.cli as cli\n"
+            "try:\n"
+            "    with contextlib.redirect_stdout(io.StringIO()):\n"
+            "        cli.main(sys.argv[1:])\n"
+            "except SystemExit:\n"
+            "    pass\n"
+            "print('\\n'.join(sorted(sys.modules)))\n")
+    out = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, check=True,
+                         timeout=60).stdout
+    return set(out.split())
+
+
+def test_top_level_help_imports_no_command_module():
+    loaded = _modules_after(["--help"])
+    modules = {c.module for c in COMMANDS}
+    assert loaded & modules == set()
+    assert not any(m.startswith(("zenoh", "msgspec", "rowpilot.services", "rowpilot.bridge")) for m in loaded)
+
+
+@pytest.mark.parametrize("name", VEHICLE_SERVICES)
+def test_vehicle_service_loads_only_its_own_command(name):
+    loaded = _modules_after([name, "--help"])
+    others = {c.module for c in COMMANDS if c.name != name}
+    assert loaded & others == set()
+    heavy = sorted(m for m in loaded if any(m == h or m.startswith(h + ".") for h in NOT_FOR_SERVICES))
+    assert heavy == [], f"rowpilot {name} loads {heavy}"
+
+
+def test_unknown_command_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["no-such-command"])
+    assert info.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_full_parser_knows_every_command():
+    parser = build_parser()
+    for cmd in COMMANDS:
+        args = parser.parse_args([cmd.name, *_minimal_args(cmd.name)])
+        assert args._command is cmd
+
+
+def _minimal_args(name: str) -> list[str]:
+    return {"calibrate": ["was", "x.mcap"], "bench": ["sim"], "report": ["x.mcap"], "replay": ["x.mcap"]}.get(name, [])
 
 
 def test_bad_config_exits_2(tmp_path):

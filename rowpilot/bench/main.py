@@ -21,6 +21,7 @@ BENCHES = {
     "steering": ("rowpilot.bench.steering", "ECU step responses and the bridge's 50 Hz transmit jitter"),
     "safety": ("rowpilot.bench.safety", "trip-to-manual latencies"),
     "sim": ("rowpilot.bench.sim", "lockstep simulator speed"),
+    "footprint": ("rowpilot.bench.footprint", "import time and RSS of each service"),
 }
 
 
