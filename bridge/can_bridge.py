@@ -36,27 +36,23 @@ from typing import Callable
 
 import can
 
-from rowpilot.bridge.core import (
-    Backoff,
-    BusCondition,
-    Decision,
-    GateParams,
-    HeldAlarm,
-    PeriodMeter,
-    SteeringGate,
-    TxSchedule,
-    can_frame_data,
-    classify_error_frame,
-    link_down_status,
-    override_reason,
-    steer_status_from_ecu,
-)
+from rowpilot.bridge.core import Backoff, BusCondition, HeldAlarm, PeriodMeter, classify_error_frame
 from rowpilot.bridge.realtime import apply_realtime_priority, sleep_until
 from rowpilot.protocol import messages as m
 from rowpilot.protocol.errors import CanCodecError, MessageDecodeError
 from rowpilot.protocol.keys import Signal
 from rowpilot.protocol.steering_can import ECU_TIMEOUT_S, ECU_TO_HOST_ID, HOST_TO_ECU_ID, EcuStatus, counter_step, decode_ecu_status
+from rowpilot.protocol.steering_gate import (
+    Decision,
+    GateParams,
+    SteeringGate,
+    can_frame_data,
+    link_down_status,
+    override_reason,
+    steer_status_from_ecu,
+)
 from rowpilot.services.runtime.bus import Inbox, Overflow, Sample
+from rowpilot.services.runtime.schedule import Schedule
 from rowpilot.services.runtime.config import CanConfig, VehicleConfig
 from rowpilot.services.runtime.errors import ConfigError, DeviceError
 from rowpilot.services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
@@ -386,7 +382,7 @@ class CanBridge:
             await asyncio.to_thread(reader.join, 1.0)
 
     async def _transmit_loop(self, link: _Link, loop: asyncio.AbstractEventLoop) -> None:
-        schedule = TxSchedule(self.period_s, loop.time())
+        schedule = Schedule(self.period_s, loop.time())
         next_housekeeping = loop.time() + HOUSEKEEPING_PERIOD_S
         while link.failure is None:
             await sleep_until(loop, schedule.deadline)

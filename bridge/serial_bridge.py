@@ -28,23 +28,22 @@ import dataclasses
 import logging
 from typing import Callable
 
-from rowpilot.bridge.core import (
-    Decision,
-    GateParams,
-    PeriodMeter,
-    SteeringGate,
-    TxSchedule,
-    echo_lag,
-    link_down_status,
-    serial_message,
-    steer_status_from_controller,
-)
+from rowpilot.bridge.core import PeriodMeter, echo_lag
 from rowpilot.bridge.realtime import apply_realtime_priority, sleep_until
 from rowpilot.protocol import messages as m
 from rowpilot.protocol.errors import MessageDecodeError
 from rowpilot.protocol.keys import Signal
 from rowpilot.protocol.steering_serial import COMMS_TIMEOUT_S, ControllerStatus, SerialFramer, encode_frame
+from rowpilot.protocol.steering_gate import (
+    Decision,
+    GateParams,
+    SteeringGate,
+    link_down_status,
+    serial_message,
+    steer_status_from_controller,
+)
 from rowpilot.services.runtime.bus import Inbox, Overflow, Sample
+from rowpilot.services.runtime.schedule import Schedule
 from rowpilot.services.runtime.config import VehicleConfig
 from rowpilot.services.runtime.errors import ConfigError, DeviceError
 from rowpilot.services.runtime.serial_link import SerialLink, SerialSettings
@@ -224,7 +223,7 @@ class SerialBridge:
 
     async def _transmit_on_grid(self) -> None:
         loop = asyncio.get_running_loop()
-        schedule = TxSchedule(self.period_s, loop.time())
+        schedule = Schedule(self.period_s, loop.time())
         next_housekeeping = loop.time() + HOUSEKEEPING_PERIOD_S
         while True:
             await sleep_until(loop, schedule.deadline)

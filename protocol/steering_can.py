@@ -40,6 +40,7 @@ from dataclasses import dataclass
 from typing import Final
 
 from rowpilot.protocol.errors import CanCodecError
+from rowpilot.protocol.safety import STEERING_LINK_TIMEOUT_S
 
 # -- bus parameters (spec "CAN protocol") -----------------------------------------------
 
@@ -47,7 +48,7 @@ HOST_TO_ECU_ID: Final = 0x005
 ECU_TO_HOST_ID: Final = 0x006
 BITRATE_DEFAULT: Final = 500_000
 PERIOD_S: Final = 0.02  # 50 Hz both directions
-ECU_TIMEOUT_S: Final = 0.2  # spec: no frame for > 200 ms -> ECU leaves auto, alarms
+ECU_TIMEOUT_S: Final = STEERING_LINK_TIMEOUT_S  # spec: no frame for > 200 ms -> ECU leaves auto, alarms
 FRAME_LENGTH: Final = 8
 
 DBC_PATH: Final = pathlib.Path(__file__).with_name("steering_ecu.dbc")

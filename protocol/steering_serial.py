@@ -41,6 +41,7 @@ from dataclasses import dataclass
 from typing import Final, TypeAlias, TypeVar
 
 from rowpilot.protocol.errors import SerialFrameError
+from rowpilot.protocol.safety import STEERING_LINK_TIMEOUT_S
 
 # -- framing constants ---------------------------------------------------------------
 
@@ -69,7 +70,7 @@ PAPER_COMMAND_RATE_HZ: Final = 10.0
 DEFAULT_COMMAND_RATE_HZ: Final = 50.0
 """rowpilot sends at the steer/command rate so one lost frame does not trip the timeout."""
 
-COMMS_TIMEOUT_S: Final = 0.2
+COMMS_TIMEOUT_S: Final = STEERING_LINK_TIMEOUT_S
 """Controller drops to MANUAL without a valid host frame for this long (same 200 ms
 as the wheeled ECU, DESIGN.md "Safety rules")."""
 

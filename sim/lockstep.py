@@ -58,7 +58,7 @@ from dataclasses import dataclass, field, replace
 import msgspec
 import numpy as np
 
-from rowpilot.bridge.core import Decision, can_frame_data, serial_message
+from rowpilot.protocol.steering_gate import Decision, can_frame_data, serial_message
 from rowpilot.protocol import steering_serial as rs
 from rowpilot.protocol.errors import CanCodecError
 from rowpilot.protocol.messages import GgaFixQuality, Mode, SteerCommand, SteerRequest, ValveDirection, VehicleKind

@@ -1,4 +1,4 @@
-"""bridge.core: the grant and its 200 ms rule, latched trips, command selection,
+"""protocol.steering_gate and bridge.core: the grant and its 200 ms rule, latched trips, command selection,
 frame building, status translation, error frames, the transmit schedule."""
 
 import math
@@ -7,31 +7,26 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rowpilot.bridge.core import (
-    GRANT_MAX_AGE_S,
+from rowpilot.bridge.core import Backoff, BusCondition, HeldAlarm, PeriodMeter, classify_error_frame, echo_lag
+from rowpilot.protocol.safety import GRANT_MAX_AGE_S
+from rowpilot.protocol.steering_gate import (
     MANUAL_HOST_COMMAND,
     MANUAL_VALVE_COMMAND,
-    Backoff,
-    BusCondition,
     CommandSelector,
     Decision,
     DenyReason,
     GateParams,
     GrantKeeper,
-    HeldAlarm,
-    PeriodMeter,
     SteeringGate,
-    TxSchedule,
     can_frame_data,
-    classify_error_frame,
     command_problem,
-    echo_lag,
     link_down_status,
     override_reason,
     serial_message,
     steer_status_from_controller,
     steer_status_from_ecu,
 )
+from rowpilot.services.runtime.schedule import Schedule as TxSchedule
 from rowpilot.protocol.messages import Mode, SteerCommand, SupervisorMode, ValveDirection, VehicleKind
 from rowpilot.protocol.steering_can import (
     EcuFault,

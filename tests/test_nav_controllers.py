@@ -633,3 +633,25 @@ def test_navigator_tracks_through_rtk_float_within_the_grace_only():
     assert not late.state.ready and "RTK" in late.state.reason and late.steer_request is None
     assert fix(4, 2.3).state.ready
     assert not fix(1, 2.4).state.ready  # below float: refused at once
+
+
+def test_navigator_float_grace_ends_at_exactly_the_grace():
+    """The supervisor's boundary (protocol.safety.within_grace): at exactly the grace
+    the navigator stops producing requests."""
+    from rowpilot.protocol.messages import VehicleKind
+    from rowpilot.services.navigator.controllers import make_controller
+    from rowpilot.services.navigator.core import NavFix, Navigator, NavigatorParams
+    from rowpilot.services.navigator.paths import ab_line
+
+    nav = Navigator(NavigatorParams(float_grace_s=2.0), make_controller("stanley", VehicleKind.TRACKED),
+                    VehicleKind.TRACKED)
+    nav.load(ab_line((0.0, 0.0), (0.0, 100.0)), "m", 0.0)
+
+    def fix(q, t):
+        return nav.update(NavFix(east_m=0.05, north_m=1.0 + (t - 100.0) * 0.5, heading_deg=0.0, speed_mps=0.5,
+                                 quality=q, age_s=0.01), t)
+
+    assert fix(4, 100.0).state.ready
+    assert fix(5, 100.5).state.ready  # float starts: float_since = 100.5
+    assert fix(5, 102.4999).state.ready
+    assert not fix(5, 102.5).state.ready

@@ -535,6 +535,21 @@ def test_rtk_float_grace_timing() -> None:
     assert "RTK float for 2.010 s (grace 2.000 s)" in out.mode.reason
 
 
+def test_float_grace_boundary_is_the_navigators() -> None:
+    """One boundary (protocol.safety.within_grace): tolerated while float has lasted
+    less than the grace; at exactly the grace the supervisor trips (the navigator
+    refuses at the same instant: test_nav_controllers)."""
+    rig = engaged(rtk_float_grace_s=2.0)
+    rig.fix = fix(FLOAT)
+    rig.now += 0.02
+    rig.feed()
+    float_since = rig.now
+    rig.run(1.96)
+    assert rig.sup.tick(float_since + 1.9999).mode.mode is Mode.AUTO
+    out = rig.sup.tick(float_since + 2.0)
+    assert_tripped(rig, [out], AlarmCode.GNSS_FLOAT_GRACE_EXCEEDED.value)
+
+
 def test_zero_float_grace_trips_on_the_first_float_fix_after_it() -> None:
     rig = engaged(rtk_float_grace_s=0.0)
     rig.fix = fix(FLOAT)

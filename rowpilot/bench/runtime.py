@@ -19,7 +19,7 @@ import time
 
 from rowpilot.protocol import messages as m
 from rowpilot.protocol.keys import KeySpace
-from rowpilot.bench.stats import summary
+from rowpilot.services.runtime.stats import summary
 from rowpilot.services.runtime.bus import ZenohBus
 from rowpilot.services.runtime.config import ZenohMode, ZenohSettings
 from rowpilot.services.runtime.zenoh_session import open_session

@@ -11,7 +11,7 @@ of every 0x005 frame, 0x006 status, torque crossing and ECU mode change on
 from an operator's engage request on ``supervisor/engage`` with auto frames on
 the bus, and is timed to the first manual frame (Data[0] != 2) read off the bus.
 
-Figures (``n``, ``median``, ``p99``, ``max`` in ms, rowpilot/bench/stats.py):
+Figures (``n``, ``median``, ``p99``, ``max`` in ms, services/runtime/stats.py):
 
 - ``torque_to_manual_ms``: the ECU's measured column torque crossing ±800 mV
   (the control tick that sampled it) -> the bridge's manual 0x005 on the bus.
@@ -68,7 +68,7 @@ from rowpilot.protocol import messages as m
 from rowpilot.protocol.errors import MessageDecodeError
 from rowpilot.protocol.keys import KeySpace, Signal
 from rowpilot.protocol.messages import Mode, VehicleKind
-from rowpilot.bench.stats import summary
+from rowpilot.services.runtime.stats import summary
 from rowpilot.demo.scenario import DemoScenario, vehicle_toml
 from rowpilot.services.navigator.mission import save_mission
 from rowpilot.services.runtime.bus import Overflow, Publisher, ZenohBus

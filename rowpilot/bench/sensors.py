@@ -28,7 +28,7 @@ from rowpilot.protocol import messages as m
 from rowpilot.protocol.geodesy import LocalFrame
 from rowpilot.protocol.keys import KeySpace, Signal
 from rowpilot.protocol.nmea import EpochAssembler, NmeaDecoder
-from rowpilot.bench.stats import summary
+from rowpilot.services.runtime.stats import summary
 from rowpilot.services.gnss.core import GnssCore, GnssParams
 from rowpilot.services.runtime.bus import ZenohBus
 from rowpilot.services.runtime.config import ZenohMode, ZenohSettings

@@ -58,7 +58,7 @@ from rowpilot.protocol.steering_can import (
     encode_ecu_status,
     rate_code_to_radps,
 )
-from rowpilot.bench.stats import percentile, summary
+from rowpilot.services.runtime.stats import percentile, summary
 from rowpilot.services.runtime.bus import ZenohBus
 from rowpilot.services.runtime.config import ZenohMode, ZenohSettings
 from rowpilot.services.runtime.zenoh_session import open_session

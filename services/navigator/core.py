@@ -26,6 +26,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
+from rowpilot.protocol.safety import within_grace
 from rowpilot.protocol.messages import GgaFixQuality, NavEvent, NavEventKind, NavState, SteerRequest, VehicleKind
 from rowpilot.services.navigator.controllers import Controller, TrackingInput
 from rowpilot.protocol.angles import heading_to_math_rad, wrap_deg
@@ -318,7 +319,7 @@ class Navigator:
         if fix.quality == GgaFixQuality.RTK_FLOAT:
             if self._float_since is None:
                 self._float_since = now
-            if now - self._float_since < self.params.float_grace_s and self._was_ready:
+            if within_grace(self._float_since, now, self.params.float_grace_s) and self._was_ready:
                 return ""  # within the float grace: keep tracking (the supervisor times it too)
         else:
             self._float_since = None

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any, Final
 
+from rowpilot.protocol.safety import within_grace
 from rowpilot.protocol.messages import (
     CompassAttitude,
     EngageReply,
@@ -345,14 +346,15 @@ def check_gnss_fresh(p: SupervisorParams, o: Observations, now: float) -> Failur
 
 
 def check_gnss_rtk_trip(p: SupervisorParams, o: Observations, now: float) -> Failure | None:
-    """DESIGN.md: below RTK fixed trips, with a configurable grace for float:
-    float is tolerated for ``rtk_float_grace_s`` (strictly more trips)."""
+    """docs/design.md "Safety rules": below RTK fixed trips, with a configurable grace
+    for float: float is tolerated while it has lasted less than ``rtk_float_grace_s``
+    (:func:`~rowpilot.protocol.safety.within_grace`, the navigator's boundary too)."""
     quality = o.fix_quality
     if quality == GgaFixQuality.RTK_FIXED:
         return None
     if quality == GgaFixQuality.RTK_FLOAT:
         assert o.float_since is not None
-        if now - o.float_since <= p.rtk_float_grace_s:
+        if within_grace(o.float_since, now, p.rtk_float_grace_s):
             return None
         return Failure(AlarmCode.GNSS_FLOAT_GRACE_EXCEEDED.value,
                        f"RTK float for {now - o.float_since:.3f} s (grace {p.rtk_float_grace_s:.3f} s)")
@@ -441,7 +443,7 @@ def check_speed_trip(p: SupervisorParams, o: Observations, now: float) -> Failur
     speed = o.fix_speed_mps
     if speed is not None and speed > p.max_speed_mps:
         return Failure(AlarmCode.SPEED_OUT_OF_RANGE.value, _speed_text(p, speed))
-    if o.speed_bad_since is None or now - o.speed_bad_since <= p.low_speed_grace_s:
+    if o.speed_bad_since is None or within_grace(o.speed_bad_since, now, p.low_speed_grace_s):
         return None
     return Failure(AlarmCode.SPEED_OUT_OF_RANGE.value,
                    f"{_speed_text(p, speed)} for {now - o.speed_bad_since:.3f} s"

@@ -1,0 +1,449 @@
+"""What a steering bridge may put on the wire: the grant, the command, the frame.
+
+The pure decision rules of ``rowpilot bridge-can`` and ``rowpilot bridge-serial``,
+in the lowest layer so that the bridges and the lockstep simulator run the very
+same functions (the simulator never imports the bridges). No I/O, no clocks: every
+call takes the time it needs. docs/bridges.md explains the rules; in short:
+
+* **Fail-safe by construction** (docs/design.md "Safety rules"): a bridge sends auto
+  only while it holds an auto grant from ``supervisor/mode`` that it RECEIVED less
+  than :data:`~rowpilot.protocol.safety.GRANT_MAX_AGE_S` ago (its own clock) and
+  whose ``grant_until`` (the supervisor's clock) has not passed; otherwise manual.
+  A supervisor that dies, hangs or is cut off therefore ends auto within 200 ms,
+  whatever ``grant_until`` says and however the two clocks differ (:class:`GrantKeeper`).
+* **Latched trips.** A local torque trip, a lost link and start-up drop the grant
+  and refuse auto until a NEW engagement: a ``supervisor/mode`` in manual, or an
+  auto grant whose ``seq`` differs from the tripped one (the supervisor's ``seq``
+  counts mode changes, so every re-engagement has a new one).
+* **Fresh commands only**: the latest ``steer/command`` younger than
+  ``command_timeout_s``, of this bridge's vehicle kind, in auto, and valid for
+  the wire; after a reconnect only a command received after it
+  (:class:`CommandSelector`). Manual frames carry no set-point (neutral values).
+* **Second line of defence** (wheeled): a 0x006 showing the column torque beyond
+  the supervisor's threshold, or the ECU's DRIVER_OVERRIDE bit, trips the bridge
+  itself (:func:`override_reason`).
+
+Also here: the frames for a decision (0x005 via :mod:`rowpilot.protocol.steering_can`,
+RS232 via :mod:`rowpilot.protocol.steering_serial`) and the device status as
+``steer/status``.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+from typing import Final
+
+from rowpilot.protocol.messages import Mode, SteerCommand, SteerStatus, SupervisorMode, ValveDirection, VehicleKind
+from rowpilot.protocol.safety import COMMAND_TIMEOUT_MAX_S, GRANT_MAX_AGE_S
+from rowpilot.protocol.steering_can import (
+    ANGLE_MAX_DEG,
+    ANGLE_MIN_DEG,
+    RATE_CODE_MIN,
+    EcuFault,
+    EcuMode,
+    EcuStatus,
+    HostCommand,
+    encode_host_command,
+    fault_names,
+    radps_to_rate_code,
+)
+from rowpilot.protocol.steering_serial import (
+    ControllerFault,
+    ControllerMode,
+    ControllerStatus,
+    SteerSetpoint,
+    ValveCommand,
+    ValveSide,
+    heading_change_from_angle_deg,
+)
+
+__all__ = [
+    "CommandSelector",
+    "DEFAULT_COMMAND_TIMEOUT_S",
+    "Decision",
+    "DenyReason",
+    "GateParams",
+    "Grant",
+    "GrantKeeper",
+    "MANUAL_HOST_COMMAND",
+    "MANUAL_VALVE_COMMAND",
+    "SteeringGate",
+    "can_frame_data",
+    "command_problem",
+    "link_down_status",
+    "override_reason",
+    "serial_message",
+    "steer_status_from_controller",
+    "steer_status_from_ecu",
+]
+
+DEFAULT_COMMAND_TIMEOUT_S: Final = 0.1
+
+MANUAL_HOST_COMMAND: Final = HostCommand(EcuMode.MANUAL, 0.0, RATE_CODE_MIN)
+"""What a manual 0x005 carries. The ECU reads nothing but Data[0] of a manual frame
+(spec ECU rules), so the set-point is neutral: a manual frame never carries a stale
+or leftover target."""
+
+MANUAL_VALVE_COMMAND: Final = ValveCommand(ControllerMode.MANUAL, ValveSide.NONE, 0.0)
+"""What a manual RS232 frame is: both 5/2 valves off, flow 0 (docs/protocol-rs232.md)."""
+
+
+class DenyReason(str, enum.Enum):
+    """Why the bridge sends manual now (diagnostics; the first failing rule)."""
+
+    LATCHED = "latched"  # start-up, local trip or link loss: waiting for a new engagement
+    NO_GRANT = "no_grant"  # supervisor/mode says manual, or nothing received yet
+    GRANT_STALE = "grant_stale"  # the last grant was received >= 200 ms ago
+    GRANT_EXPIRED = "grant_expired"  # now >= grant_until
+    NO_COMMAND = "no_command"  # none yet, or none since the reconnect
+    COMMAND_STALE = "command_stale"
+    COMMAND_MANUAL = "command_manual"  # the steering service itself asks for manual
+    COMMAND_INVALID = "command_invalid"  # outside what the wire can carry
+
+
+# -- the grant -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Grant:
+    """An auto grant as held: ``until`` in the supervisor's clock, ``received`` in ours."""
+
+    seq: int
+    until: float
+    received: float
+
+
+class GrantKeeper:
+    """Holds the supervisor's auto grant and applies the 200 ms rule.
+
+    ``auto_allowed(now)`` is true only when the last ``supervisor/mode`` said auto,
+    ``now < grant_until`` and ``0 <= now - received < max_age_s``. The receipt time
+    is the bridge's own clock, so the rule holds even if ``grant_until`` lies far in
+    the future or the supervisor's clock is ahead: a grant not renewed ends auto
+    within ``max_age_s``. A bridge clock ahead of the supervisor's only shortens
+    grants (fail-safe); a negative age (our clock stepped back) denies.
+
+    Start-up is latched: auto needs a manual ``supervisor/mode`` first, so the bridge
+    never joins an engagement it did not see begin.
+    """
+
+    def __init__(self, max_age_s: float = GRANT_MAX_AGE_S) -> None:
+        if not 0.0 < max_age_s <= GRANT_MAX_AGE_S:
+            raise ValueError(f"max_age_s must be in (0, {GRANT_MAX_AGE_S}] s (the 200 ms rule)")
+        self.max_age_s = max_age_s
+        self._grant: Grant | None = None
+        self._latched = True
+        self._tripped_seq: int | None = None
+        self.refused = 0  # auto messages refused while latched
+        self.trips = 0
+
+    @property
+    def grant(self) -> Grant | None:
+        return self._grant
+
+    @property
+    def latched(self) -> bool:
+        """True while auto waits for a new engagement."""
+        return self._latched
+
+    def update(self, mode: SupervisorMode, received: float) -> None:
+        """One ``supervisor/mode`` message, ``received`` = its receipt time (our clock)."""
+        if mode.mode is not Mode.AUTO:
+            # The supervisor has left auto: this also acknowledges a latched trip (as
+            # the host's manual frame does for the ECU).
+            self._grant = None
+            self._latched = False
+            return
+        if mode.grant_until is None:
+            self._grant = None  # "auto" without a grant is no grant
+            self.refused += 1
+            return
+        if self._latched:
+            if self._tripped_seq is None or mode.seq == self._tripped_seq:
+                self.refused += 1
+                return
+            self._latched = False  # a different seq: a new engagement
+        elif mode.seq == self._tripped_seq:
+            # A late copy of the engagement that tripped (after a manual was seen).
+            self.refused += 1
+            return
+        self._tripped_seq = None
+        self._grant = Grant(mode.seq, mode.grant_until, received)
+
+    def trip(self) -> bool:
+        """Drop the grant and latch until a new engagement. True when a grant was held."""
+        grant = self._grant
+        if grant is None:
+            return False
+        self.trips += 1
+        self._grant = None
+        self._latched = True
+        self._tripped_seq = grant.seq
+        return True
+
+    def deny_reason(self, now: float) -> DenyReason | None:
+        """None when auto is allowed at ``now``, else the first rule that fails."""
+        grant = self._grant
+        if grant is None:
+            return DenyReason.LATCHED if self._latched else DenyReason.NO_GRANT
+        age = now - grant.received
+        if not 0.0 <= age < self.max_age_s:
+            return DenyReason.GRANT_STALE
+        if not now < grant.until:
+            return DenyReason.GRANT_EXPIRED
+        return None
+
+    def auto_allowed(self, now: float) -> bool:
+        return self.deny_reason(now) is None
+
+
+# -- the command -----------------------------------------------------------------------------
+
+
+def command_problem(command: SteerCommand) -> str | None:
+    """Why ``command`` cannot go on the wire as auto (None if it can).
+
+    Out-of-range values are refused, never clamped: a bad command must not become a
+    plausible one (docs/protocol-can.md, "Codec rules").
+    """
+    if command.kind is VehicleKind.WHEELED:
+        if not ANGLE_MIN_DEG <= command.target_angle_deg <= ANGLE_MAX_DEG:
+            return f"target_angle_deg {command.target_angle_deg:+.1f} outside the ECU's +-40 deg"
+        if command.rate_radps is None:
+            return "rate_radps missing (the ECU needs an angular speed)"
+        return None
+    if (command.valve_direction is None) != (command.valve_flow_pct is None):
+        return "valve_direction and valve_flow_pct must come together"
+    return None
+
+
+class CommandSelector:
+    """The latest ``steer/command`` of one vehicle kind, while fresh."""
+
+    def __init__(self, kind: VehicleKind, timeout_s: float = DEFAULT_COMMAND_TIMEOUT_S) -> None:
+        if not 0.0 < timeout_s <= COMMAND_TIMEOUT_MAX_S:
+            raise ValueError(f"timeout_s must be in (0, {COMMAND_TIMEOUT_MAX_S}] s")
+        self.kind = kind
+        self.timeout_s = timeout_s
+        self._command: SteerCommand | None = None
+        self._received = -math.inf
+        self._not_before = -math.inf
+        self.wrong_kind = 0
+
+    def update(self, command: SteerCommand, received: float) -> bool:
+        """Take a command; False (and ignored) when it is for another vehicle kind."""
+        if command.kind is not self.kind:
+            self.wrong_kind += 1
+            return False
+        self._command = command
+        self._received = received
+        return True
+
+    def require_after(self, now: float) -> None:
+        """Forget the held command; only one received at or after ``now`` counts
+        (after a reconnect: never send a set-point from before the outage)."""
+        self._command = None
+        self._not_before = now
+
+    def deny_reason(self, now: float) -> DenyReason | None:
+        command = self._command
+        if command is None or self._received < self._not_before:
+            return DenyReason.NO_COMMAND
+        if not 0.0 <= now - self._received < self.timeout_s:
+            return DenyReason.COMMAND_STALE
+        if command.mode is not Mode.AUTO:
+            return DenyReason.COMMAND_MANUAL
+        if command_problem(command) is not None:
+            return DenyReason.COMMAND_INVALID
+        return None
+
+    def current(self, now: float) -> SteerCommand | None:
+        """The command an auto frame may carry at ``now``, else None."""
+        return self._command if self.deny_reason(now) is None else None
+
+
+# -- grant + command: what to send --------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GateParams:
+    kind: VehicleKind
+    command_timeout_s: float = DEFAULT_COMMAND_TIMEOUT_S
+    grant_max_age_s: float = GRANT_MAX_AGE_S
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One frame's worth of decision: auto with ``command``, or manual because ``reason``."""
+
+    auto: bool
+    command: SteerCommand | None = None
+    reason: DenyReason | None = None
+
+
+class SteeringGate:
+    """Everything a bridge decides, fed with what it receives."""
+
+    def __init__(self, params: GateParams) -> None:
+        self.params = params
+        self.grants = GrantKeeper(params.grant_max_age_s)
+        self.commands = CommandSelector(params.kind, params.command_timeout_s)
+
+    def on_mode(self, mode: SupervisorMode, received: float) -> None:
+        self.grants.update(mode, received)
+
+    def on_command(self, command: SteerCommand, received: float) -> bool:
+        return self.commands.update(command, received)
+
+    def trip(self) -> bool:
+        """Local trip (torque / override): drop and latch the grant."""
+        return self.grants.trip()
+
+    def link_lost(self) -> None:
+        """The adapter or port failed: what was granted before is not resumed."""
+        self.grants.trip()
+
+    def link_restored(self, now: float) -> None:
+        """Reconnected: manual until a new engagement and a command received from now."""
+        self.grants.trip()
+        self.commands.require_after(now)
+
+    def decide(self, now: float) -> Decision:
+        reason = self.grants.deny_reason(now) or self.commands.deny_reason(now)
+        if reason is not None:
+            return Decision(auto=False, reason=reason)
+        return Decision(auto=True, command=self.commands.current(now))
+
+
+def can_frame_data(decision: Decision) -> bytes:
+    """The 8 data bytes of 0x005 for a decision (mode 2 only for an auto decision)."""
+    command = decision.command
+    if not decision.auto or command is None:
+        return encode_host_command(MANUAL_HOST_COMMAND)
+    assert command.rate_radps is not None  # command_problem() refused it otherwise
+    return encode_host_command(
+        HostCommand(EcuMode.AUTO, command.target_angle_deg, radps_to_rate_code(command.rate_radps))
+    )
+
+
+def serial_message(decision: Decision) -> SteerSetpoint | ValveCommand:
+    """The RS232 host message for a decision.
+
+    A command with valve fields is a :class:`ValveCommand` (the steering service runs
+    the heading PID itself); otherwise a :class:`SteerSetpoint` whose Δψ is positive
+    CLOCKWISE (the paper's ψ2 - ψ1) while rowpilot's angles are positive left.
+    """
+    command = decision.command
+    if not decision.auto or command is None:
+        return MANUAL_VALVE_COMMAND
+    if command.valve_direction is not None and command.valve_flow_pct is not None:
+        return ValveCommand(ControllerMode.AUTO, ValveSide[command.valve_direction.name],
+                            command.valve_flow_pct)
+    return SteerSetpoint(
+        ControllerMode.AUTO,
+        heading_change_from_angle_deg(command.target_angle_deg),
+        target_heading_deg=command.target_heading_deg,
+    )
+
+
+# -- the second line of defence -----------------------------------------------------------
+
+
+def override_reason(status: EcuStatus, threshold_mv: float) -> str | None:
+    """Why this 0x006 must end auto at once (None if it need not).
+
+    wheeled-steering.md "Driver override": beyond ±800 mV (strictly, as the
+    supervisor reads it) the driver is steering; the ECU's DRIVER_OVERRIDE bit says
+    it has already left auto. Either way the bridge stops sending auto itself, so the
+    override does not wait for the supervisor's round trip.
+    """
+    if EcuFault.DRIVER_OVERRIDE in status.faults:
+        return "ECU reports driver override"
+    if abs(status.torque_mv) > threshold_mv:
+        return f"column torque {status.torque_mv:+.0f} mV beyond ±{threshold_mv:.0f} mV"
+    return None
+
+
+# -- status translation --------------------------------------------------------------------
+
+
+def steer_status_from_ecu(status: EcuStatus, received: float, alarm: str = "") -> SteerStatus:
+    """A decoded 0x006 as ``steer/status`` (stamped with its receipt time).
+
+    ECU mode FAULT reads as manual (the clutch is open) with the fault bits listed;
+    a FAULT without bits is reported as ``fault_mode`` so it can never look healthy.
+    """
+    faults = list(fault_names(status.faults))
+    if status.mode is EcuMode.FAULT and not faults:
+        faults.append("fault_mode")
+    return SteerStatus(
+        stamp=received,
+        mode=Mode.AUTO if status.mode is EcuMode.AUTO else Mode.MANUAL,
+        link_ok=True,
+        wheel_angle_deg=status.wheel_angle_deg,
+        torque_mv=status.torque_mv,
+        motor_current_a=status.motor_current_a,
+        board_temp_c=status.board_temp_c,
+        supply_v=status.supply_v,
+        clutch_closed=status.clutch_closed,
+        faults=faults,
+        counter=status.counter,
+        alarm=alarm,
+    )
+
+
+_KNOWN_CONTROLLER_FAULTS: Final = int(
+    ControllerFault.COMMS_TIMEOUT
+    | ControllerFault.LOW_AIR_PRESSURE
+    | ControllerFault.COMPASS_FAULT
+    | ControllerFault.VALVE_FAULT
+    | ControllerFault.OVERPRESSURE
+)
+
+
+def _controller_fault_names(faults: ControllerFault) -> list[str]:
+    # Iterating a Flag yields its single-bit members only (NONE is skipped).
+    names = [f.name.lower() for f in ControllerFault if f in faults and f.name]
+    unknown = int(faults) & ~_KNOWN_CONTROLLER_FAULTS
+    # protocol-rs232.md: reserved bits are kept, never dropped: any nonzero value is a fault.
+    names += [f"unknown_0x{bit:04x}" for bit in (1 << i for i in range(16)) if unknown & bit]
+    return names
+
+
+def steer_status_from_controller(status: ControllerStatus, received: float,
+                                 alarm: str = "") -> SteerStatus:
+    """A tracked controller's ControllerStatus as ``steer/status``.
+
+    Both 5/2 valves on at once is not a direction: reported as a fault
+    ``both_valves_on`` with no valve_direction.
+    """
+    faults = _controller_fault_names(status.faults)
+    direction: ValveDirection | None
+    if status.left_valve_on and status.right_valve_on:
+        direction = None
+        faults.append("both_valves_on")
+    elif status.left_valve_on:
+        direction = ValveDirection.LEFT
+    elif status.right_valve_on:
+        direction = ValveDirection.RIGHT
+    else:
+        direction = ValveDirection.NONE
+    return SteerStatus(
+        stamp=received,
+        mode=Mode.AUTO if status.mode is ControllerMode.AUTO else Mode.MANUAL,
+        link_ok=True,
+        heading_deg=status.heading_deg,
+        air_pressure_mpa=status.air_pressure_mpa,
+        valve_direction=direction,
+        valve_flow_pct=status.flow_pct,
+        faults=faults,
+        counter=status.loop_counter,
+        alarm=alarm,
+    )
+
+
+def link_down_status(now: float, alarm: str) -> SteerStatus:
+    """What the bridge publishes while it cannot hear the ECU / controller."""
+    return SteerStatus(stamp=now, mode=Mode.MANUAL, link_ok=False, alarm=alarm)
