@@ -14,7 +14,7 @@ import logging
 import signal
 from pathlib import Path
 
-from rowpilot.cli import COMMANDS
+from rowpilot.commands import COMMANDS
 from rowpilot.services.launcher.core import RestartPolicy
 from rowpilot.services.launcher.procs import ChildSpec, Supervisor
 from rowpilot.services.runtime.config import load_vehicle_config
