@@ -7,7 +7,7 @@ harness runs the same pieces as ``rowpilot sim --vehicle-kind wheeled``
 (sim/wheeled_realtime.py): :class:`sim.slcan_adapter.SlcanPtyAdapter` with the
 ECU firmware on the plant (:class:`sim.assembly.WheeledAssembly`), the GNSS and
 compass ptys, ``sim/truth`` and fault injection on ``sim/control`` (the real
-:func:`sim.main.apply_controls`), and publishes what happens on the bus as one
+:func:`rowpilot.sim.realtime.apply_controls`), and publishes what happens on the bus as one
 JSON record per event on ``rowpilot/<v>/test/bus``. Every record carries
 ``seq`` (consecutive from 0, so a reader can prove it missed none; a missed one
 is fetched again from the queryable ``rowpilot/<v>/test/bus_history``), ``kind`` and
@@ -52,7 +52,6 @@ import os
 import signal
 import sys
 import time
-from pathlib import Path
 
 from rowpilot.protocol.messages import VehicleKind
 from rowpilot.protocol.steering_can import HOST_TO_ECU_ID, fault_names
@@ -67,7 +66,7 @@ from rowpilot.services.runtime.service import (
     setup_logging,
 )
 from rowpilot.sim.assembly import SimSettings, WheeledAssembly
-from rowpilot.sim.main import MAX_CATCH_UP_S, announce, apply_controls, gnss_loop, publish_periodic
+from rowpilot.sim.realtime import MAX_CATCH_UP_S, announce, apply_controls, gnss_loop, publish_periodic
 from rowpilot.sim.ptys import PtyPort
 from rowpilot.sim.slcan_adapter import SlcanPtyAdapter
 

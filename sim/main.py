@@ -16,30 +16,20 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
-import json
 import logging
 import math
-import sys
 from pathlib import Path
 
-import msgspec
-
-from rowpilot.protocol import messages as m
-from rowpilot.protocol.errors import MessageDecodeError
-from rowpilot.protocol.keys import Signal
 from rowpilot.protocol.messages import VehicleKind
-from rowpilot.services.runtime.bus import Overflow
 from rowpilot.services.runtime.config import VehicleConfig
 from rowpilot.services.runtime.errors import ConfigError
 from rowpilot.services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
 from rowpilot.sim.assembly import SimSettings, TrackedAssembly
 from rowpilot.sim.ptys import PtyPort
+from rowpilot.sim.realtime import MAX_CATCH_UP_S, announce, apply_controls, gnss_loop, publish_periodic
 
 log = logging.getLogger(__name__)
 
-TRUTH_PERIOD_S = 0.05
-DEVICES_PERIOD_S = 1.0
-MAX_CATCH_UP_S = 0.5
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -90,69 +80,6 @@ def run(args: argparse.Namespace) -> int:
 
         return run_service("sim", args, lambda ctx: run_wheeled(ctx, settings, args.device_dir), config=cfg)
     return run_service("sim", args, lambda ctx: run_tracked(ctx, settings, args.device_dir), config=cfg)
-
-
-def announce(ctx: ServiceContext, ports: list[tuple[str, str, str]]) -> m.SimDevices:
-    """Print one JSON line per device (stdout, flushed) and build sim/devices."""
-    devices = [m.DeviceInfo(device=name, protocol=proto, path=path) for name, proto, path in ports]
-    for d in devices:
-        sys.stdout.write(json.dumps({"device": d.device, "protocol": d.protocol, "path": d.path}) + "\n")
-    sys.stdout.flush()
-    return m.SimDevices(stamp=ctx.clock(), devices=devices)
-
-
-async def apply_controls(ctx: ServiceContext, assembly) -> None:
-    """sim/control: scenario changes and fault injection."""
-    inbox = ctx.bus.subscribe(ctx.keys.key(Signal.SIM_CONTROL), maxsize=32, overflow=Overflow.DROP_NEWEST)
-    async for sample in inbox:
-        try:
-            ctl = m.decode(sample.payload, m.SimControl, sample.key)
-        except MessageDecodeError as err:
-            ctx.diag.decode_error("sim/control", err, ctx.clock(), log)
-            continue
-        log.info("sim: control %s", {k: v for k, v in msgspec.structs.asdict(ctl).items()
-                                        if v is not None and k != "stamp"})
-        if ctl.gnss_quality is not None:
-            assembly.set_gnss_quality(ctl.gnss_quality)
-        if ctl.gnss_silent is not None:
-            assembly.faults.gnss_silent = ctl.gnss_silent
-        if ctl.compass_silent is not None:
-            assembly.faults.compass_silent = ctl.compass_silent
-        if ctl.steering_silent is not None:
-            assembly.faults.steering_silent = ctl.steering_silent
-        if ctl.driver_torque_nm is not None:
-            assembly.faults.driver_torque_nm = ctl.driver_torque_nm
-        if ctl.speed_mps is not None:
-            assembly.speed_cmd_mps = ctl.speed_mps
-
-
-async def publish_periodic(ctx: ServiceContext, assembly, devices: m.SimDevices) -> None:
-    truth_pub = ctx.bus.publisher(ctx.keys.key(Signal.SIM_TRUTH))
-    devices_pub = ctx.bus.publisher(ctx.keys.key(Signal.SIM_DEVICES))
-    next_devices = 0.0
-    while True:
-        now = ctx.clock()
-        truth_pub.send(assembly.truth(now))
-        ctx.diag.tick("sim/truth", now)
-        if now >= next_devices:
-            devices_pub.send(msgspec.structs.replace(devices, stamp=now))
-            next_devices = now + DEVICES_PERIOD_S
-        await asyncio.sleep(TRUTH_PERIOD_S)
-
-
-async def gnss_loop(ctx: ServiceContext, assembly, port: PtyPort) -> None:
-    """One epoch per receiver period on the UTC grid, written after the output latency."""
-    period = assembly.gnss.period_s
-    latency = assembly.gnss.params.latency_s
-    t_epoch = math.floor(ctx.clock() / period) * period + period
-    while True:
-        await asyncio.sleep(max(0.0, t_epoch + latency - ctx.clock()))
-        port.write(assembly.gnss_epoch(t_epoch))
-        ctx.diag.tick("gnss_epochs", ctx.clock())
-        t_epoch += period
-        if ctx.clock() - t_epoch > MAX_CATCH_UP_S:
-            t_epoch = math.floor(ctx.clock() / period) * period + period
-            ctx.diag.count("gnss_epochs_skipped")
 
 
 async def plant_loop(ctx: ServiceContext, assembly, steering: PtyPort, compass: PtyPort) -> None:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from rowpilot.services.runtime.service import ServiceContext
 from rowpilot.sim.assembly import SimSettings, WheeledAssembly
-from rowpilot.sim.main import MAX_CATCH_UP_S, announce, apply_controls, gnss_loop, publish_periodic
+from rowpilot.sim.realtime import MAX_CATCH_UP_S, announce, apply_controls, gnss_loop, publish_periodic
 from rowpilot.sim.ptys import PtyPort
 from rowpilot.sim.slcan_adapter import SlcanPtyAdapter
 
