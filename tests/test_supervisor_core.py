@@ -1146,3 +1146,16 @@ def test_sustained_conditions_never_leave_it_in_auto(steps: list) -> None:
                                 link_ok=world.link_ok), now)
             c.tick(now)
     event("calls in auto: " + ("0" if not c.auto_calls else "<100" if c.auto_calls < 100 else "100+"))
+
+
+def test_an_unwritable_event_log_trips_refuses_engage_and_recovers() -> None:
+    """docs/safety.md "Event log": auto only while every decision can be recorded."""
+    rig = engaged()
+    out = rig.sup.on_event_log("No space left on device", rig.now)
+    assert_tripped(rig, [out], AlarmCode.EVENT_LOG_FAILED.value)
+    rig.run(0.1)
+    refused = rig.sup.request(Mode.AUTO, rig.now, "test").reply
+    assert refused is not None and not refused.accepted and "event log not writable" in refused.reason
+    rig.sup.on_event_log(None, rig.now)
+    rig.run(0.1)
+    rig.engage()

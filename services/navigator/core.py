@@ -25,19 +25,33 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
+from typing import Final
 
 from rowpilot.protocol.safety import within_grace
-from rowpilot.protocol.messages import GgaFixQuality, NavEvent, NavEventKind, NavState, SteerRequest, VehicleKind
+from rowpilot.protocol.messages import (
+    CompassAttitude,
+    GgaFixQuality,
+    GnssFix,
+    GnssHeading,
+    NavEvent,
+    NavEventKind,
+    NavState,
+    SteerRequest,
+    VehicleKind,
+)
 from rowpilot.services.navigator.controllers import Controller, TrackingInput
 from rowpilot.protocol.angles import heading_to_math_rad, wrap_deg
 from rowpilot.services.navigator.paths import Path, PathError, PathProjection, SegmentKind
-from rowpilot.services.runtime.config import AntennaConfig, NavigatorConfig
+from rowpilot.services.runtime.config import AntennaConfig, VehicleConfig
 
 __all__ = [
     "NavFix",
     "NavOutput",
     "Navigator",
+    "NavigatorNode",
     "NavigatorParams",
+    "ATTITUDE_MAX_AGE_S",
+    "HEADING_MAX_AGE_S",
     "RowStats",
     "control_point_from_antenna",
 ]
@@ -127,22 +141,25 @@ class RowStats:
 
 @dataclass(frozen=True)
 class NavigatorParams:
-    max_fix_age_s: float = 0.35
-    switch_window_m: float = 1.0
-    max_segment_advance: int = 4
-    # RTK float is tracked through for this long (the supervisor's
-    # rtk_float_grace_s: one number, in the supervisor's config section);
-    # beyond it, or below float, the navigator refuses.
-    float_grace_s: float = 0.0
+    """Built by :meth:`from_config`; defaults and ranges are the config's
+    (services/runtime/config.py NavigatorConfig), declared once there."""
+
+    max_fix_age_s: float
+    switch_window_m: float
+    max_segment_advance: int
+    # RTK float is tracked through for this long: the supervisor's
+    # rtk_float_grace_s (one number for both); beyond it, or below float, the
+    # navigator refuses.
+    float_grace_s: float
 
     @classmethod
-    def from_config(cls, cfg: NavigatorConfig, float_grace_s: float = 0.0) -> NavigatorParams:
-        """``float_grace_s``: the vehicle's supervisor.rtk_float_grace_s."""
+    def from_config(cls, cfg: VehicleConfig) -> NavigatorParams:
+        nav = cfg.navigator
         return cls(
-            max_fix_age_s=cfg.max_fix_age_s,
-            switch_window_m=cfg.switch_window_m,
-            max_segment_advance=cfg.max_segment_advance,
-            float_grace_s=float_grace_s,
+            max_fix_age_s=nav.max_fix_age_s,
+            switch_window_m=nav.switch_window_m,
+            max_segment_advance=nav.max_segment_advance,
+            float_grace_s=cfg.supervisor.rtk_float_grace_s,
         )
 
 
@@ -442,3 +459,78 @@ class Navigator:
 
 def _finite_pose(fix: NavFix) -> bool:
     return math.isfinite(fix.east_m) and math.isfinite(fix.north_m) and math.isfinite(fix.heading_deg)
+
+
+# -- the service's inputs -------------------------------------------------------------------
+
+HEADING_MAX_AGE_S: Final = 0.3
+"""A dual-antenna gnss/heading is fresh for 3 periods of the 10 Hz receiver."""
+
+ATTITUDE_MAX_AGE_S: Final = 0.25
+"""A compass/attitude is fresh for 5 periods of the 20 Hz compass."""
+
+
+class NavigatorNode:
+    """Everything ``rowpilot navigator`` decides, fed with the messages it receives.
+
+    The service shell and the lockstep simulator both drive this (one source of
+    truth). Per fix: the heading is the dual-antenna gnss/heading when fresh (and
+    of a usable quality > 0), else the compass; roll and pitch from a fresh compass
+    sample (else level); the antenna moves to the control point with the lever arm
+    (:func:`control_point_from_antenna`); the first usable pose decides where the
+    mission starts (a navigator restarted mid-field resumes on the segment the
+    vehicle is on, :meth:`Path.acquire`); then :meth:`Navigator.update`.
+    """
+
+    def __init__(self, navigator: Navigator, path: Path, mission_id: str, antenna: AntennaConfig,
+                 heading_max_age_s: float = HEADING_MAX_AGE_S,
+                 attitude_max_age_s: float = ATTITUDE_MAX_AGE_S) -> None:
+        self.navigator = navigator
+        self.path = path
+        self.mission_id = mission_id
+        self.antenna = antenna
+        self.heading_max_age_s = heading_max_age_s
+        self.attitude_max_age_s = attitude_max_age_s
+        self._heading: tuple[GnssHeading, float] | None = None
+        self._attitude: tuple[CompassAttitude, float] | None = None
+        self._resumed = False
+
+    def start(self, now: float) -> NavEvent:
+        """Load the mission on its first segment (the mission_loaded event)."""
+        self._resumed = False
+        return self.navigator.load(self.path, self.mission_id, now)
+
+    def on_heading(self, heading: GnssHeading, received: float) -> None:
+        if heading.quality > 0:  # 0: the receiver says its heading is invalid
+            self._heading = (heading, received)
+
+    def on_attitude(self, attitude: CompassAttitude, received: float) -> None:
+        self._attitude = (attitude, received)
+
+    def on_fix(self, fix: GnssFix, now: float) -> NavOutput:
+        att = self._attitude
+        att_fresh = att is not None and now - att[1] <= self.attitude_max_age_s
+        if self._heading is not None and now - self._heading[1] <= self.heading_max_age_s:
+            heading_deg = self._heading[0].heading_deg
+        elif att_fresh:
+            heading_deg = att[0].heading_deg  # type: ignore[index]
+        else:
+            return NavOutput(None, self.navigator.not_ready(now, "no fresh heading (gnss/heading or compass/attitude)"))
+        if fix.east_m is None or fix.north_m is None:
+            return NavOutput(None, self.navigator.not_ready(now, "fix without local coordinates (gnss origin not set yet)"))
+        roll = att[0].roll_deg if att_fresh and att[0].roll_deg is not None else 0.0  # type: ignore[index]
+        pitch = att[0].pitch_deg if att_fresh and att[0].pitch_deg is not None else 0.0  # type: ignore[index]
+        east, north = control_point_from_antenna(fix.east_m, fix.north_m, heading_deg, roll, pitch, self.antenna)
+        events: list[NavEvent] = []
+        if not self._resumed:
+            self._resumed = True
+            segment = self.path.acquire(east, north, heading_deg)
+            if segment is not None and segment != self.navigator.segment_index:
+                events.append(self.navigator.load(self.path, self.mission_id, now, start_segment=segment))
+        out = self.navigator.update(NavFix(east_m=east, north_m=north, heading_deg=heading_deg,
+                                           speed_mps=fix.speed_mps or 0.0, quality=fix.quality,
+                                           age_s=now - fix.stamp, measured_east_m=fix.east_m,
+                                           measured_north_m=fix.north_m), now)
+        if events:
+            out = NavOutput(out.steer_request, out.state, events + out.events)
+        return out

@@ -1,9 +1,10 @@
 """``rowpilot navigator``: gnss/fix + heading + attitude -> nav/steer_request and nav/state.
 
-Once per fix: pick the heading (dual-antenna gnss/heading when fresh, else the
-compass), move the antenna position to the control point with the lever arm
-and the compass's roll and pitch (services/navigator/core.py), and run the
-navigator core. It refuses to produce a request from stale or non-RTK input
+Once per fix the navigator core (services/navigator/core.py, NavigatorNode)
+picks the heading (dual-antenna gnss/heading when fresh, else the compass), moves
+the antenna position to the control point with the lever arm and the compass's
+roll and pitch, resumes a restarted mission where the vehicle is, and tracks the
+path; this shell only moves messages. It refuses to produce a request from stale or non-RTK input
 and says why in nav/state (ready false); what that means for the vehicle is the
 supervisor's decision. Mission events go to nav/events, and the plan is
 published on nav/plan (at start and every few seconds, for monitors that join late).
@@ -15,22 +16,20 @@ import argparse
 import asyncio
 import dataclasses
 import logging
-import types
 
 from rowpilot.protocol import messages as m
 from rowpilot.protocol.keys import Signal
 from rowpilot.protocol.messages import VehicleKind
 from rowpilot.services.navigator.controllers import VehicleModel, make_controller
-from rowpilot.services.navigator.core import NavFix, Navigator, NavigatorParams, control_point_from_antenna
+from rowpilot.services.navigator.core import Navigator, NavigatorNode, NavigatorParams
 from rowpilot.services.navigator.mission import Mission, MissionError, load_mission
 from rowpilot.services.runtime.bus import INPUT_INBOX, Overflow
 from rowpilot.services.runtime.errors import ConfigError
+from rowpilot.services.runtime.schedule import ticks
 from rowpilot.services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
 
 log = logging.getLogger(__name__)
 
-HEADING_MAX_AGE_S = 0.3  # 3 periods of a 10 Hz dual-antenna heading
-ATTITUDE_MAX_AGE_S = 0.25  # 5 periods of the 20 Hz compass
 PLAN_PERIOD_S = 5.0
 
 
@@ -67,18 +66,10 @@ def run(args: argparse.Namespace) -> int:
     return run_service("navigator", args, entry, config=cfg)
 
 
-@dataclasses.dataclass
-class _Latest:
-    heading: m.GnssHeading | None = None
-    heading_at: float = 0.0
-    attitude: m.CompassAttitude | None = None
-    attitude_at: float = 0.0
-
-
-
 async def main(ctx: ServiceContext, mission: Mission, controller) -> None:
     cfg = ctx.config
     nav = Navigator(NavigatorParams.from_config(cfg.navigator, cfg.supervisor.rtk_float_grace_s), controller, cfg.kind)
+    node = NavigatorNode(nav, mission.path, mission.mission_id, cfg.antenna)
     keys = ctx.keys
     fixes = ctx.bus.subscribe(keys.key(Signal.GNSS_FIX), maxsize=INPUT_INBOX, overflow=Overflow.DROP_OLDEST)
     headings = ctx.bus.subscribe(keys.key(Signal.GNSS_HEADING), maxsize=INPUT_INBOX, overflow=Overflow.DROP_OLDEST)
@@ -87,75 +78,44 @@ async def main(ctx: ServiceContext, mission: Mission, controller) -> None:
     state_pub = ctx.bus.publisher(keys.key(Signal.NAV_STATE))
     events_pub = ctx.bus.publisher(keys.key(Signal.NAV_EVENTS))
     plan_pub = ctx.bus.publisher(keys.key(Signal.NAV_PLAN))
-    latest = _Latest()
-    resume = types.SimpleNamespace(done=False)
-    loaded = nav.load(mission.path, mission.mission_id, ctx.clock())
+    loaded = node.start(ctx.clock())
     events_pub.send(loaded)
     log.info("navigator: %s with the %s controller", loaded.detail, controller.name)
 
     async def take_headings() -> None:
         async for sample in headings:
             msg = ctx.decode(sample, m.GnssHeading, "gnss/heading")
-            if msg is not None and msg.quality > 0:
-                latest.heading, latest.heading_at = msg, sample.received
+            if msg is not None:
+                node.on_heading(msg, sample.received)
 
     async def take_attitude() -> None:
         async for sample in attitudes:
             msg = ctx.decode(sample, m.CompassAttitude, "compass/attitude")
             if msg is not None:
-                latest.attitude, latest.attitude_at = msg, sample.received
+                node.on_attitude(msg, sample.received)
 
     async def publish_plan() -> None:
-        while True:
+        plan_pub.send(mission.nav_plan(ctx.clock()))
+        async for _ in ticks(PLAN_PERIOD_S):
             plan_pub.send(mission.nav_plan(ctx.clock()))
-            await asyncio.sleep(PLAN_PERIOD_S)
-
-    def on_fix(fix: m.GnssFix, received: float) -> None:
-        now = ctx.clock()
-        att_fresh = latest.attitude is not None and now - latest.attitude_at <= ATTITUDE_MAX_AGE_S
-        if latest.heading is not None and now - latest.heading_at <= HEADING_MAX_AGE_S:
-            heading = latest.heading.heading_deg
-        elif att_fresh:
-            heading = latest.attitude.heading_deg
-        else:
-            state_pub.send(nav.not_ready(now, "no fresh heading (gnss/heading or compass/attitude)"))
-            return
-        if fix.east_m is None or fix.north_m is None:
-            state_pub.send(nav.not_ready(now, "fix without local coordinates (gnss origin not set yet)"))
-            return
-        roll = latest.attitude.roll_deg if att_fresh and latest.attitude.roll_deg is not None else 0.0
-        pitch = latest.attitude.pitch_deg if att_fresh and latest.attitude.pitch_deg is not None else 0.0
-        east, north = control_point_from_antenna(fix.east_m, fix.north_m, heading, roll, pitch, cfg.antenna)
-        if not resume.done:
-            # The first usable pose decides where the mission starts: a navigator
-            # restarted mid-field (launcher restart, power cycle) resumes on the
-            # segment the vehicle is on instead of the mission's first one.
-            resume.done = True
-            segment = mission.path.acquire(east, north, heading)
-            if segment is not None and segment != nav.segment_index:
-                event = nav.load(mission.path, mission.mission_id, now, start_segment=segment)
-                events_pub.send(event)
-                log.info("navigator: resuming the mission at segment %d (row %s)", segment, event.row)
-        out = nav.update(NavFix(east_m=east, north_m=north, heading_deg=heading, speed_mps=fix.speed_mps or 0.0,
-                                quality=fix.quality, age_s=now - fix.stamp,
-                                measured_east_m=fix.east_m, measured_north_m=fix.north_m), now)
-        if out.steer_request is not None:
-            req_pub.send(out.steer_request)
-            ctx.diag.tick("nav/steer_request", now)
-        state_pub.send(out.state)
-        for event in out.events:
-            events_pub.send(event)
-            log.info("navigator: %s%s", event.kind.value, f" row {event.row}" if event.row is not None else "")
 
     async def take_fixes() -> None:
         async for sample in fixes:
             fix = ctx.decode(sample, m.GnssFix, "gnss/fix")
             if fix is not None:
-                on_fix(fix, sample.received)
+                now = ctx.clock()
+                out = node.on_fix(fix, now)
+                if out.steer_request is not None:
+                    req_pub.send(out.steer_request)
+                    ctx.diag.tick("nav/steer_request", now)
+                state_pub.send(out.state)
+                for event in out.events:
+                    events_pub.send(event)
+                    log.info("navigator: %s%s", event.kind.value, f" row {event.row}" if event.row is not None else "")
             ctx.diag.set_drops("gnss/fix", fixes.dropped)
 
     async with asyncio.TaskGroup() as tg:
+        tg.create_task(publish_plan())
         tg.create_task(take_headings())
         tg.create_task(take_attitude())
         tg.create_task(take_fixes())
-        tg.create_task(publish_plan())

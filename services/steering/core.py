@@ -33,7 +33,9 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Final
 
-from rowpilot.protocol.messages import Mode, SteerCommand, SteerRequest, VehicleKind
+import msgspec
+
+from rowpilot.protocol.messages import Mode, SteerCommand, SteerRequest, SteerStatus, VehicleKind
 from rowpilot.protocol.steering_can import (
     ANGLE_MAX_DEG,
     ANGLE_MIN_DEG,
@@ -67,6 +69,7 @@ __all__ = [
     "WasFit",
     "WheeledSetpoint",
     "WheeledSteering",
+    "WheeledSteeringNode",
     "WheeledSteeringParams",
     "bicycle_angle_from_turn_radius_deg",
     "build_tracked_command",
@@ -847,3 +850,47 @@ def tracked_params_from_config(cfg: VehicleConfig) -> TrackedSteeringParams:
 
 def _clamp(value: float, low: float, high: float) -> float:
     return max(low, min(high, value))
+
+
+# -- the wheeled service's decisions ------------------------------------------------------
+
+
+class WheeledSteeringNode:
+    """Everything ``rowpilot steering`` decides on a wheeled vehicle, fed with what it
+    receives (the service shell and the lockstep simulator drive this one object).
+
+    Requests set the ECU set-point (:class:`WheeledSteering`); every ``steer/status``
+    with a wheel angle goes to the actuator monitor; a latched actuator fault turns
+    every command manual, with the faults named (docs/steering.md "Actuator monitor").
+    """
+
+    def __init__(self, steering: WheeledSteering, monitor: ActuatorMonitor) -> None:
+        self.steering = steering
+        self.monitor = monitor
+        self._faults: list[str] = []
+
+    @property
+    def faults(self) -> list[str]:
+        return list(self._faults)
+
+    def on_request(self, request: SteerRequest, received: float) -> None:
+        self.steering.setpoint(request, received)
+
+    def on_status(self, status: SteerStatus, received: float) -> list[str] | None:
+        """Returns the new fault list when it changed, else None."""
+        if status.wheel_angle_deg is None:
+            return None
+        sp = self.steering.last_setpoint
+        found = self.monitor.update(sp.ecu_target_deg, sp.rate_radps, status.wheel_angle_deg,
+                                    status.mode is Mode.AUTO, received)
+        new = sorted(f.value for f in found)
+        if new == self._faults:
+            return None
+        self._faults = new
+        return list(new)
+
+    def command(self, now: float) -> SteerCommand:
+        cmd = self.steering.command(now)
+        if self._faults:
+            cmd = msgspec.structs.replace(cmd, mode=Mode.MANUAL, faults=list(self._faults))
+        return cmd

@@ -17,15 +17,21 @@ import argparse
 import asyncio
 import logging
 
-import msgspec
-
 from rowpilot.protocol import messages as m
 from rowpilot.protocol.keys import Signal
-from rowpilot.protocol.messages import Mode, VehicleKind
+from rowpilot.protocol.messages import VehicleKind
 from rowpilot.services.runtime.bus import INPUT_INBOX, Inbox, Overflow, Sample
+from rowpilot.services.runtime.schedule import ticks
 from rowpilot.services.runtime.service import ServiceContext, run_service
-from rowpilot.services.steering.core import (ActuatorMonitor, TrackedSteering, WheeledSteering, monitor_params_from_config,
-                                    tracked_params_from_config, wheeled_params_from_config)
+from rowpilot.services.steering.core import (
+    ActuatorMonitor,
+    TrackedSteering,
+    WheeledSteering,
+    WheeledSteeringNode,
+    monitor_params_from_config,
+    tracked_params_from_config,
+    wheeled_params_from_config,
+)
 
 log = logging.getLogger(__name__)
 
@@ -51,54 +57,35 @@ async def main(ctx: ServiceContext) -> None:
         await _run_tracked(ctx, requests, pub, period)
 
 
-async def _tick(period: float, clock):
-    """A drift-free schedule: yields at start + k * period (skipping ahead after a stall)."""
-    loop = asyncio.get_running_loop()
-    next_t = loop.time()
-    while True:
-        next_t += period
-        delay = next_t - loop.time()
-        if delay < -period:
-            next_t = loop.time()
-            delay = 0.0
-        await asyncio.sleep(max(0.0, delay))
-        yield clock()
+def _ticks(ctx: ServiceContext, period: float):
+    return ticks(period, lambda skipped: ctx.diag.count("steer_command_ticks_skipped", skipped))
 
 
 async def _run_wheeled(ctx: ServiceContext, requests: Inbox[Sample], pub, period: float) -> None:
-    steering = WheeledSteering(wheeled_params_from_config(ctx.config))
-    monitor = ActuatorMonitor(monitor_params_from_config(ctx.config.steering))
+    node = WheeledSteeringNode(WheeledSteering(wheeled_params_from_config(ctx.config)),
+                               ActuatorMonitor(monitor_params_from_config(ctx.config.steering)))
     statuses = ctx.bus.subscribe(ctx.keys.key(Signal.STEER_STATUS), maxsize=INPUT_INBOX, overflow=Overflow.DROP_OLDEST)
-    faults: list[str] = []
 
     async def take_requests() -> None:
         async for sample in requests:
             req = ctx.decode(sample, m.SteerRequest, "nav/steer_request")
             if req is not None:
-                steering.setpoint(req, sample.received)
+                node.on_request(req, sample.received)
 
     async def watch_status() -> None:
-        nonlocal faults
         async for sample in statuses:
             st = ctx.decode(sample, m.SteerStatus, "steer/status")
-            if st is None or st.wheel_angle_deg is None:
+            if st is None:
                 continue
-            sp = steering.last_setpoint
-            found = monitor.update(sp.ecu_target_deg, sp.rate_radps, st.wheel_angle_deg,
-                                   st.mode is Mode.AUTO, sample.received)
-            new = sorted(f.value for f in found)
-            if new != faults:
-                if new:
-                    log.error("steering: actuator fault %s: %s", ", ".join(new),
-                              "; ".join(monitor.reasons.values()))
-                faults = new
+            changed = node.on_status(st, sample.received)
+            if changed:
+                log.error("steering: actuator fault %s: %s", ", ".join(changed),
+                          "; ".join(node.monitor.reasons.values()))
 
     async def publish() -> None:
-        async for now in _tick(period, ctx.clock):
-            cmd = steering.command(now)
-            if faults:
-                cmd = msgspec.structs.replace(cmd, mode=Mode.MANUAL, faults=list(faults))
-            pub.send(cmd)
+        async for _ in _ticks(ctx, period):
+            now = ctx.clock()
+            pub.send(node.command(now))
             ctx.diag.tick("steer/command", now)
             ctx.diag.set_drops("nav/steer_request", requests.dropped)
 
@@ -125,7 +112,8 @@ async def _run_tracked(ctx: ServiceContext, requests: Inbox[Sample], pub, period
                 steering.on_heading(att.heading_deg, sample.received)
 
     async def publish() -> None:
-        async for now in _tick(period, ctx.clock):
+        async for _ in _ticks(ctx, period):
+            now = ctx.clock()
             pub.send(steering.command(now))
             ctx.diag.tick("steer/command", now)
             ctx.diag.set_drops("compass/attitude", attitude.dropped)

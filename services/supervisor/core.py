@@ -74,6 +74,7 @@ class AlarmCode(str, enum.Enum):
     NAV_NOT_READY = "NAV_NOT_READY"
     XTE_BEYOND_SAFE_DISTANCE = "XTE_BEYOND_SAFE_DISTANCE"
     SPEED_OUT_OF_RANGE = "SPEED_OUT_OF_RANGE"
+    EVENT_LOG_FAILED = "EVENT_LOG_FAILED"
 
 
 SERVICE_LOST_PREFIX: Final = "SERVICE_LOST:"
@@ -210,7 +211,7 @@ class Observations:
     __slots__ = (
         "fix_at", "fix_quality", "fix_speed_mps", "float_since", "speed_bad_since",
         "heading_at", "attitude_at", "nav_at", "nav", "steer_request_at",
-        "status_at", "status_progress_at", "status", "alive",
+        "status_at", "status_progress_at", "status", "alive", "event_log_error",
     )
 
     def __init__(self) -> None:
@@ -228,6 +229,7 @@ class Observations:
         self.status_progress_at: float | None = None  # a steer/status whose counter moved
         self.status: SteerStatus | None = None
         self.alive: dict[str, bool] = {}
+        self.event_log_error: str | None = None  # why the event log cannot be written, None if it can
 
 
 # -- the rules: one small function each ------------------------------------------------
@@ -465,6 +467,13 @@ def check_services(p: SupervisorParams, alive: Mapping[str, bool]) -> list[Failu
     ]
 
 
+def check_event_log(o: Observations) -> Failure | None:
+    """Auto only while every decision can be recorded (docs/safety.md "Event log")."""
+    if o.event_log_error is None:
+        return None
+    return Failure(AlarmCode.EVENT_LOG_FAILED.value, f"event log not writable: {o.event_log_error}")
+
+
 def trip_failures(p: SupervisorParams, o: Observations, mode: Mode, mode_since: float,
                   now: float) -> list[Failure]:
     """Every trip condition that holds at ``now``. Values of a stale stream are not
@@ -491,6 +500,7 @@ def trip_failures(p: SupervisorParams, o: Observations, mode: Mode, mode_since: 
     if o.nav is not None and nav_is_fresh(p, o, now):
         found.append(check_nav_ready(o.nav))
         found.append(check_xte(p, o.nav))
+    found.append(check_event_log(o))
     failures = [f for f in found if f is not None]
     failures.extend(check_services(p, o.alive))
     return failures
@@ -523,6 +533,7 @@ def engage_failures(p: SupervisorParams, o: Observations, now: float) -> list[Fa
     if o.nav is not None and nav_is_fresh(p, o, now):
         found.append(check_nav_ready(o.nav))
         found.append(check_xte(p, o.nav))
+    found.append(check_event_log(o))
     failures = [f for f in found if f is not None]
     failures.extend(check_services(p, o.alive))
     return failures
@@ -693,6 +704,12 @@ class Supervisor:
 
     def on_liveliness(self, service: str, alive: bool, now: float) -> Outputs:
         self._obs.alive[service] = alive
+        self._evaluate(now)
+        return self._finish()
+
+    def on_event_log(self, error: str | None, now: float) -> Outputs:
+        """The shell could (None) or could not (why) write the event log."""
+        self._obs.event_log_error = error
         self._evaluate(now)
         return self._finish()
 

@@ -23,6 +23,7 @@ from rowpilot.protocol.keys import Signal
 from rowpilot.protocol.messages import Mode, VehicleKind
 from rowpilot.services.runtime.bus import INPUT_INBOX, Overflow, Request
 from rowpilot.services.runtime.errors import ConfigError, ServiceError
+from rowpilot.services.runtime.schedule import ticks
 from rowpilot.services.runtime.service import ServiceContext, run_service
 from rowpilot.services.supervisor.core import Outputs, Supervisor, SupervisorParams
 from rowpilot.services.supervisor.eventlog import EventLog, read_tail
@@ -54,21 +55,34 @@ class _Shell:
         self.mode_pub = ctx.bus.publisher(keys.key(Signal.SUPERVISOR_MODE))
         self.alarm_pub = ctx.bus.publisher(keys.key(Signal.SUPERVISOR_ALARM))
         self.event_pub = ctx.bus.publisher(keys.key(Signal.SUPERVISOR_EVENTS))
-        self.log_failed = False
+
+    def _append(self, out: Outputs) -> str | None:
+        """One write + fsync per decision; the error text when it failed."""
+        try:
+            self.log.append_many(out.events)
+        except ServiceError as err:
+            return str(err)
+        return None
 
     def handle(self, out: Outputs) -> None:
-        """Log first (fsync), then announce."""
-        try:
-            self.log.append_many(out.events)  # one write + fsync per decision
-        except ServiceError as err:
-            # Cannot record: refuse to be in auto (and say so once).
-            if not self.log_failed:
-                log.error("supervisor: event log failed (%s): staying in manual", err)
-            self.log_failed = True
-        if self.log_failed and self.core.mode is Mode.AUTO:
-            forced = self.core.request(Mode.MANUAL, self.ctx.clock(), "event log failure")
-            out = Outputs(mode=forced.mode, mode_changed=True, alarms=out.alarms + forced.alarms,
-                          events=out.events + forced.events, reply=out.reply)
+        """Log first (fsync), then announce. Whether the log can be written is an
+        input of the core (it refuses and ends auto while it cannot)."""
+        error = self._append(out)
+        if error != self.core.observations.event_log_error:
+            if error is not None:
+                log.error("supervisor: event log failed (%s): manual until it can be written", error)
+            else:
+                log.warning("supervisor: event log writable again")
+            more = self.core.on_event_log(error, self.ctx.clock())
+            if error is None:
+                self._append(more)
+            reply = out.reply
+            if error is not None and reply is not None and reply.accepted and reply.mode is Mode.AUTO:
+                # The engagement could not be recorded, so it did not happen.
+                reply = m.EngageReply(accepted=False, mode=more.mode.mode,
+                                      reason=f"refused: event log not writable: {error}")
+            out = Outputs(mode=more.mode, mode_changed=out.mode_changed or more.mode_changed,
+                          alarms=out.alarms + more.alarms, events=out.events + more.events, reply=reply)
         if out.mode_changed:
             self.publish_mode(out.mode)
             if out.mode.mode is Mode.MANUAL:
@@ -179,16 +193,9 @@ TICK_HZ = 200.0  # deadline checks: a silence is seen within 5 ms of its deadlin
 
 async def _timer(ctx: ServiceContext, shell: _Shell) -> None:
     """Check every deadline at TICK_HZ; publish the mode (the grant refresh) at mode_rate_hz."""
-    period = 1.0 / TICK_HZ
     publish_every = max(1, round(TICK_HZ / ctx.config.supervisor.mode_rate_hz))
-    loop = asyncio.get_running_loop()
-    next_t = loop.time()
     n = 0
-    while True:
-        next_t += period
-        await asyncio.sleep(max(0.0, next_t - loop.time()))
-        if loop.time() - next_t > 4 * period:
-            next_t = loop.time()
+    async for _ in ticks(1.0 / TICK_HZ, lambda skipped: ctx.diag.count("timer_ticks_skipped", skipped)):
         out = shell.core.tick(ctx.clock())
         shell.handle(out)
         n += 1
