@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 import functools
 import logging
 import re
@@ -53,7 +52,7 @@ from rowpilot.protocol.steering_gate import (
 )
 from rowpilot.services.runtime.bus import Inbox, Overflow, Sample
 from rowpilot.services.runtime.schedule import Schedule
-from rowpilot.services.runtime.config import CanConfig, VehicleConfig
+from rowpilot.services.runtime.config import CanConfig, VehicleConfig, replace_section
 from rowpilot.services.runtime.errors import ConfigError, DeviceError
 from rowpilot.services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
 
@@ -95,7 +94,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def with_overrides(cfg: VehicleConfig, args: argparse.Namespace) -> VehicleConfig:
     """The config with the CLI's CAN options applied and checked."""
     c = cfg.can
-    c = dataclasses.replace(
+    c = replace_section(
         c,
         interface=args.can_interface or c.interface,
         channel=args.can_channel or c.channel,
@@ -110,7 +109,7 @@ def with_overrides(cfg: VehicleConfig, args: argparse.Namespace) -> VehicleConfi
         raise ConfigError(f"--bitrate {c.bitrate} must be between 10 kbit/s and 1 Mbit/s")
     if not 0 <= c.realtime_priority <= 99:
         raise ConfigError(f"--realtime-priority {c.realtime_priority} must be 0..99")
-    return dataclasses.replace(cfg, can=c)
+    return replace_section(cfg, can=c)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 import logging
 from typing import Callable
 
@@ -44,7 +43,7 @@ from rowpilot.protocol.steering_gate import (
 )
 from rowpilot.services.runtime.bus import Inbox, Overflow, Sample
 from rowpilot.services.runtime.schedule import Schedule
-from rowpilot.services.runtime.config import VehicleConfig
+from rowpilot.services.runtime.config import VehicleConfig, replace_section
 from rowpilot.services.runtime.errors import ConfigError, DeviceError
 from rowpilot.services.runtime.serial_link import SerialLink, SerialSettings
 from rowpilot.services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
@@ -67,14 +66,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def with_overrides(cfg: VehicleConfig, args: argparse.Namespace) -> VehicleConfig:
     s = cfg.serial_steering
-    s = dataclasses.replace(
+    s = replace_section(
         s, port=args.port or s.port, baud=args.baud if args.baud is not None else s.baud,
         realtime_priority=args.realtime_priority if args.realtime_priority is not None else s.realtime_priority)
     if s.baud <= 0:
         raise ConfigError(f"--baud {s.baud} must be a positive baud rate")
     if not 0 <= s.realtime_priority <= 99:
         raise ConfigError(f"--realtime-priority {s.realtime_priority} must be 0..99")
-    return dataclasses.replace(cfg, serial_steering=s)
+    return replace_section(cfg, serial_steering=s)
 
 
 def run(args: argparse.Namespace) -> int:

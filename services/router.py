@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 
-from rowpilot.services.runtime.config import VehicleConfig, ZenohMode
+from rowpilot.services.runtime.config import VehicleConfig, ZenohMode, replace_section
 from rowpilot.services.runtime.service import ServiceContext, run_service
 
 
@@ -29,6 +28,6 @@ def run(args: argparse.Namespace) -> int:
         # zenoh_session); a router connects only where told to (another router).
         connect = tuple(args.connect) if args.connect else ()
         mode = ZenohMode(args.zenoh_mode) if args.zenoh_mode else ZenohMode.ROUTER
-        return dataclasses.replace(cfg, zenoh=dataclasses.replace(z, mode=mode, connect=connect))
+        return replace_section(cfg, zenoh=replace_section(z, mode=mode, connect=connect))
 
     return run_service("router", args, _main, adjust=as_router)

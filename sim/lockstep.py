@@ -67,7 +67,7 @@ from rowpilot.services.navigator.controllers import VehicleModel, make_controlle
 from rowpilot.services.navigator.core import NavFix, Navigator, NavigatorParams, RowStats, control_point_from_antenna
 from rowpilot.services.navigator.paths import Path, SegmentKind
 from rowpilot.services.navigator.plans import FieldPlan, PlanParams, Side, plan_field
-from rowpilot.services.runtime.config import VehicleConfig, default_vehicle_config
+from rowpilot.services.runtime.config import VehicleConfig, default_vehicle_config, replace_section
 from rowpilot.services.steering.core import (
     ActuatorMonitor,
     TrackedSteering,
@@ -765,7 +765,7 @@ def run_lockstep(plan: FieldPlan, settings: LockstepSettings, cfg: VehicleConfig
     / ``tracked_params``: plant and firmware variants (calibration studies)."""
     cfg = cfg if cfg is not None else default_config(settings.kind)
     if cfg.kind is not settings.kind:
-        cfg = replace(cfg, kind=settings.kind)
+        cfg = replace_section(cfg, kind=settings.kind)
     if plan.params.vehicle_kind is not settings.kind:
         raise ValueError(f"plan is for a {plan.params.vehicle_kind.value} vehicle, settings for {settings.kind.value}")
     return _Run(plan, settings, cfg, ecu_params, tracked_params).run()

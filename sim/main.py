@@ -15,13 +15,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 import logging
 import math
 from pathlib import Path
 
 from rowpilot.protocol.messages import VehicleKind
-from rowpilot.services.runtime.config import VehicleConfig
+from rowpilot.services.runtime.config import VehicleConfig, replace_section
 from rowpilot.services.runtime.errors import ConfigError
 from rowpilot.services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
 from rowpilot.sim.assembly import SimSettings, TrackedAssembly
@@ -69,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = resolve_config(args, default_kind=VehicleKind(args.vehicle_kind or "tracked"))
         if args.vehicle_kind:
-            cfg = dataclasses.replace(cfg, kind=VehicleKind(args.vehicle_kind))
+            cfg = replace_section(cfg, kind=VehicleKind(args.vehicle_kind))
         settings = _settings(cfg, args)
     except ConfigError as err:
         setup_logging(args.log_level)

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import dataclasses
 import os
 import signal
 import time
@@ -42,7 +41,7 @@ from rowpilot.protocol.steering_can import (
     radps_to_rate_code,
 )
 from rowpilot.services.runtime.bus import FakeBus, ZenohBus
-from rowpilot.services.runtime.config import VehicleConfig, ZenohSettings, default_vehicle_config
+from rowpilot.services.runtime.config import VehicleConfig, ZenohSettings, default_vehicle_config, replace_section
 from rowpilot.services.runtime.errors import ConfigError
 from rowpilot.services.runtime.service import serve
 from rowpilot.sim.ecu import EcuFirmware, EcuOutputs, EcuParams, EcuSensors, hall_voltage_for_angle
@@ -99,8 +98,8 @@ class GrantLedger:
 
 def bridge_config(channel: str, **can_changes) -> VehicleConfig:
     cfg = default_vehicle_config(VEHICLE, m.VehicleKind.WHEELED)
-    c = dataclasses.replace(cfg.can, interface="virtual", channel=channel, reconnect_initial_s=0.02, **can_changes)
-    return dataclasses.replace(cfg, can=c)
+    c = replace_section(cfg.can, interface="virtual", channel=channel, reconnect_initial_s=0.02, **can_changes)
+    return replace_section(cfg, can=c)
 
 
 class VirtualRig:

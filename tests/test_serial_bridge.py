@@ -30,7 +30,7 @@ from rowpilot.protocol.steering_serial import (
     encode_frame,
 )
 from rowpilot.services.runtime.bus import FakeBus, ZenohBus
-from rowpilot.services.runtime.config import VehicleConfig, ZenohSettings, default_vehicle_config
+from rowpilot.services.runtime.config import VehicleConfig, ZenohSettings, default_vehicle_config, replace_section
 from rowpilot.services.runtime.errors import ConfigError
 from rowpilot.services.runtime.service import serve
 from support.pty_device import PtyDevice
@@ -150,8 +150,8 @@ class Rig:
 
 def bridge_config(port: Path) -> VehicleConfig:
     cfg = default_vehicle_config(VEHICLE, m.VehicleKind.TRACKED)
-    s = dataclasses.replace(cfg.serial_steering, port=str(port), reconnect_initial_s=0.02, reconnect_max_s=0.05)
-    return dataclasses.replace(cfg, serial_steering=s)
+    s = replace_section(cfg.serial_steering, port=str(port), reconnect_initial_s=0.02, reconnect_max_s=0.05)
+    return replace_section(cfg, serial_steering=s)
 
 
 @contextlib.asynccontextmanager

@@ -770,9 +770,9 @@ def test_params_from_the_vehicle_configs() -> None:
     ],
 )
 def test_inconsistent_thresholds_are_refused(section: dict, key: str) -> None:
-    cfg = vehicle_config_from_dict({"vehicle": {"id": "t1", "kind": "wheeled"}, "supervisor": section})
-    with pytest.raises(ConfigError, match=key):
-        SupervisorParams.from_config(cfg)
+    # The rule is the config's (SupervisorConfig): refused when the file is read.
+    with pytest.raises(ConfigError, match=rf"^v\.toml: supervisor\.{key} = "):
+        vehicle_config_from_dict({"vehicle": {"id": "t1", "kind": "wheeled"}, "supervisor": section}, source="v.toml")
 
 
 @pytest.mark.parametrize(

@@ -13,7 +13,7 @@ from rowpilot.protocol import compass_tcm as tcm
 from rowpilot.protocol.keys import Signal
 from rowpilot.protocol.nmea import HdgMessage, HdtMessage, NmeaDecoder
 from rowpilot.services.compass.core import AttitudeParams, TcmStartup, attitude_from_nmea, attitude_from_tcm
-from rowpilot.services.runtime.config import CompassProtocol, VehicleConfig
+from rowpilot.services.runtime.config import CompassProtocol, VehicleConfig, replace_section
 from rowpilot.services.runtime.errors import DeviceError
 from rowpilot.services.runtime.serial_link import SerialLink, SerialSettings
 from rowpilot.services.runtime.service import ServiceContext, run_service
@@ -31,9 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     def overrides(cfg: VehicleConfig) -> VehicleConfig:
         c = cfg.compass
-        c = dataclasses.replace(c, port=args.port or c.port, baud=args.baud or c.baud,
-                                protocol=CompassProtocol(args.protocol) if args.protocol else c.protocol)
-        return dataclasses.replace(cfg, compass=c)
+        c = replace_section(c, port=args.port or c.port, baud=args.baud or c.baud,
+                            protocol=CompassProtocol(args.protocol) if args.protocol else c.protocol)
+        return replace_section(cfg, compass=c)
 
     return run_service("compass", args, main, adjust=overrides)
 

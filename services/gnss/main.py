@@ -18,7 +18,7 @@ from rowpilot.protocol.keys import Signal
 from rowpilot.protocol.nmea import EpochAssembler, EpochAssemblerParams, EpochPart, NmeaDecoder
 from rowpilot.services.gnss.core import GnssCore, GnssParams
 from rowpilot.services.runtime.serial_link import SerialLink, SerialSettings
-from rowpilot.services.runtime.config import VehicleConfig
+from rowpilot.services.runtime.config import VehicleConfig, replace_section
 from rowpilot.services.runtime.service import ServiceContext, run_service
 
 log = logging.getLogger(__name__)
@@ -32,8 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     def overrides(cfg: VehicleConfig) -> VehicleConfig:
-        g = dataclasses.replace(cfg.gnss, port=args.port or cfg.gnss.port, baud=args.baud or cfg.gnss.baud)
-        return dataclasses.replace(cfg, gnss=g)
+        g = replace_section(cfg.gnss, port=args.port or cfg.gnss.port, baud=args.baud or cfg.gnss.baud)
+        return replace_section(cfg, gnss=g)
 
     return run_service("gnss", args, main, adjust=overrides)
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 import logging
 
 from rowpilot.protocol import messages as m
@@ -24,6 +23,7 @@ from rowpilot.services.navigator.controllers import VehicleModel, make_controlle
 from rowpilot.services.navigator.core import Navigator, NavigatorNode, NavigatorParams
 from rowpilot.services.navigator.mission import Mission, MissionError, load_mission
 from rowpilot.services.runtime.bus import INPUT_INBOX, Overflow
+from rowpilot.services.runtime.config import replace_section
 from rowpilot.services.runtime.errors import ConfigError
 from rowpilot.services.runtime.schedule import ticks
 from rowpilot.services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
@@ -44,9 +44,9 @@ def run(args: argparse.Namespace) -> int:
     kind = VehicleKind(args.vehicle_kind) if args.vehicle_kind else VehicleKind.TRACKED
     try:
         cfg = resolve_config(args, default_kind=kind)
-        nav = dataclasses.replace(cfg.navigator, mission=args.mission or cfg.navigator.mission,
-                                  controller=args.controller or cfg.navigator.controller)
-        cfg = dataclasses.replace(cfg, navigator=nav)
+        nav = replace_section(cfg.navigator, mission=args.mission or cfg.navigator.mission,
+                              controller=args.controller or cfg.navigator.controller)
+        cfg = replace_section(cfg, navigator=nav)
         if not nav.mission:
             raise ConfigError("navigator: no mission (navigator.mission in the config, or --mission FILE)")
         mission = load_mission(nav.mission)

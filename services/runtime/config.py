@@ -1,22 +1,34 @@
 """Vehicle configuration: one TOML file per vehicle (deploy/vehicles/), loaded here only.
 
-The file is read into frozen dataclasses. Every key is checked: an unknown key, a
-wrong type or an out-of-range value is refused with a :class:`ConfigError` that
-names the file, the dotted key and what is wrong, before any service starts.
-Sections a vehicle does not use keep their defaults.
+Each section is declared once, below, as a frozen msgspec Struct: every key's type,
+default and range side by side (``Annotated[float, Meta(ge=..., le=...)]``), and in
+``__post_init__`` the few rules one range cannot say (min speed below max speed). The
+cores build their parameters from these sections (``SupervisorParams.from_config``,
+``NavigatorParams.from_config``, ``services.steering.core.*_params_from_config``)
+and declare no defaults of their own.
+
+No file can switch a safety rule off: every float key has finite bounds, so ``inf``
+and ``nan`` are refused, except where the declaration says what nan means
+(``Meta(extra={"nan": ...})``; gnss.origin_lat_deg / origin_lon_deg: take the first
+RTK fix). An unknown key, a wrong type or an out-of-range value is refused with one
+:class:`ConfigError` line naming the file, the dotted key and what it must be,
+before any service starts. Sections a vehicle does not use keep their defaults.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import enum
+import functools
 import math
+import re
 import tomllib
-import types
-import typing
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
+
+import msgspec
+import msgspec.inspect
+import msgspec.structs
+from msgspec import Meta
 
 from rowpilot.protocol.errors import InvalidKeyError
 from rowpilot.protocol.keys import validate_vehicle_id
@@ -32,8 +44,27 @@ class ZenohMode(str, enum.Enum):
     ROUTER = "router"
 
 
-@dataclass(frozen=True)
-class ZenohSettings:
+class CompassProtocol(str, enum.Enum):
+    TCM = "tcm"
+    NMEA = "nmea"
+
+
+class InvalidValue(ValueError):
+    """A section's ``__post_init__`` refusing ``key`` (a rule one range cannot say);
+    the loader turns it into a ConfigError naming the file and ``section.key``."""
+
+    def __init__(self, key: str, value: Any, what: str) -> None:
+        super().__init__(f"{key} = {value!r} must be {what}")
+        self.key = key
+        self.value = value
+        self.what = what
+
+
+_NON_BLANK = r"\S"
+_SERVICE_NAME = r"^[^*$/?# ]+$"
+
+
+class ZenohSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     """How a service joins Zenoh. Multicast scouting is always off unless the
     JSON5 ``config_file`` turns it on explicitly (loopback-only machines, and a
     vehicle network should not be flooded by discovery traffic)."""
@@ -46,65 +77,66 @@ class ZenohSettings:
     config_file: str = ""
     # Link lease: how long a frozen peer keeps its liveliness token (DESIGN.md:
     # 10 s by default in Zenoh; the supervisor's own deadlines catch hangs).
-    lease_ms: int = 0
+    lease_ms: Annotated[int, Meta(description="0 (Zenoh default) or at least 100 ms")] = 0
+
+    def __post_init__(self) -> None:
+        if self.lease_ms != 0 and self.lease_ms < 100:
+            raise InvalidValue("lease_ms", self.lease_ms, "0 (Zenoh default) or at least 100 ms")
 
 
-@dataclass(frozen=True)
-class WheeledGeometry:
+class WheeledGeometry(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     """Wheeled vehicle geometry (wheeled-steering.md: sprayer chassis / tractor)."""
 
-    wheelbase_m: float = 2.8
-    kingpin_track_m: float = 1.6
-    max_wheel_angle_deg: float = 40.0  # the ECU protocol's range
-    min_turn_radius_m: float = 4.5
+    wheelbase_m: Annotated[float, Meta(ge=0.5, le=10.0)] = 2.8
+    kingpin_track_m: Annotated[float, Meta(ge=0.3, le=5.0)] = 1.6
+    max_wheel_angle_deg: Annotated[float, Meta(gt=0.0, le=40.0, description="the ECU protocol's range")] = 40.0
+    min_turn_radius_m: Annotated[float, Meta(gt=0.0, le=100.0)] = 4.5
 
 
-@dataclass(frozen=True)
-class TrackedGeometry:
+class TrackedGeometry(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     """Tracked orchard sprayer (orchard-navigation.md: L = 1 m, 1.9 x 1.8 m)."""
 
-    track_distance_m: float = 1.0
-    length_m: float = 1.9
-    width_m: float = 1.8
+    track_distance_m: Annotated[float, Meta(ge=0.2, le=5.0)] = 1.0
+    length_m: Annotated[float, Meta(gt=0.0, le=20.0)] = 1.9
+    width_m: Annotated[float, Meta(gt=0.0, le=10.0)] = 1.8
 
 
-@dataclass(frozen=True)
-class AntennaConfig:
+class AntennaConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     """Primary antenna relative to the control point (lever arm), metres."""
 
-    height_m: float = 1.5
-    forward_m: float = 0.0
-    left_m: float = 0.0
+    height_m: Annotated[float, Meta(ge=0.0, le=10.0)] = 1.5
+    forward_m: Annotated[float, Meta(ge=-10.0, le=10.0)] = 0.0
+    left_m: Annotated[float, Meta(ge=-10.0, le=10.0)] = 0.0
 
 
-@dataclass(frozen=True)
-class GnssConfig:
+class GnssConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     port: str = "/dev/ttyUSB0"
-    baud: int = 115200
-    rate_hz: float = 10.0
-    # Local frame origin; NaN = take the first RTK-fixed position.
-    origin_lat_deg: float = math.nan
-    origin_lon_deg: float = math.nan
-    origin_alt_m: float = 0.0
+    baud: Annotated[int, Meta(gt=0, description="a baud rate")] = 115200
+    rate_hz: Annotated[float, Meta(gt=0.0, le=100.0)] = 10.0
+    # Local frame origin; NaN = take the first RTK-fixed position (checked below:
+    # a range would refuse the NaN).
+    origin_lat_deg: Annotated[float, Meta(extra={"nan": "take the first RTK fix"})] = math.nan
+    origin_lon_deg: Annotated[float, Meta(extra={"nan": "take the first RTK fix"})] = math.nan
+    origin_alt_m: Annotated[float, Meta(ge=-1000.0, le=10000.0)] = 0.0
+
+    def __post_init__(self) -> None:
+        for key, limit, what in (("origin_lat_deg", 90.0, "a latitude"), ("origin_lon_deg", 180.0, "a longitude")):
+            value = getattr(self, key)
+            if not (math.isnan(value) or -limit <= value <= limit):
+                raise InvalidValue(key, value, f"{what} in [-{limit:g}, {limit:g}] deg,"
+                                               " or nan (take the first RTK fix)")
 
 
-class CompassProtocol(str, enum.Enum):
-    TCM = "tcm"
-    NMEA = "nmea"
-
-
-@dataclass(frozen=True)
-class CompassConfig:
+class CompassConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     port: str = "/dev/ttyUSB1"
-    baud: int = 38400
+    baud: Annotated[int, Meta(gt=0, description="a baud rate")] = 38400
     protocol: CompassProtocol = CompassProtocol.TCM
-    rate_hz: float = 20.0
-    mount_offset_deg: float = 0.0
-    declination_deg: float = 0.0
+    rate_hz: Annotated[float, Meta(gt=0.0, le=100.0)] = 20.0
+    mount_offset_deg: Annotated[float, Meta(ge=-360.0, le=360.0)] = 0.0
+    declination_deg: Annotated[float, Meta(ge=-180.0, le=180.0)] = 0.0
 
 
-@dataclass(frozen=True)
-class CanConfig:
+class CanConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     """``rowpilot bridge-can`` (docs/bridges.md): the python-can bus to the ECU.
 
     ``interface``: any python-can interface (socketcan, slcan, pcan, kvaser,
@@ -115,133 +147,150 @@ class CanConfig:
     the ECU runs on its own 200 ms timeout after a reconnect.
     """
 
-    interface: str = "socketcan"
-    channel: str = "can0"
-    bitrate: int = 500_000
+    interface: Annotated[str, Meta(pattern=_NON_BLANK, description="a python-can interface name")] = "socketcan"
+    channel: Annotated[str, Meta(pattern=_NON_BLANK, description="a non-empty channel")] = "can0"
+    bitrate: Annotated[int, Meta(ge=10_000, le=1_000_000, description="10 kbit/s to 1 Mbit/s")] = 500_000
     log_file: str = ""
-    rate_hz: float = 50.0  # spec: 0x005 at 50 Hz
+    # spec: 0x005 at 50 Hz
+    rate_hz: Annotated[float, Meta(ge=10.0, le=200.0, description="the ECU times out after 200 ms")] = 50.0
     # A steer/command older than this (by receipt) is not sent as auto: 5 periods
     # of the steering service's 50 Hz.
-    command_timeout_s: float = 0.1
-    reconnect_initial_s: float = 0.1
-    reconnect_max_s: float = 2.0
-    slcan_sleep_after_open_s: float = 0.0
+    command_timeout_s: Annotated[float, Meta(ge=0.02, le=0.2)] = 0.1
+    reconnect_initial_s: Annotated[float, Meta(ge=0.01, le=10.0)] = 0.1
+    reconnect_max_s: Annotated[float, Meta(ge=0.01, le=60.0)] = 2.0
+    slcan_sleep_after_open_s: Annotated[float, Meta(ge=0.0, le=5.0)] = 0.0
     # SCHED_FIFO priority of the bridge process, 1..99 (0 = normal scheduling);
     # bridge/realtime.py says why and what it needs.
-    realtime_priority: int = 0
+    realtime_priority: Annotated[int, Meta(ge=0, le=99, description="0 = normal scheduling, else SCHED_FIFO")] = 0
 
 
-@dataclass(frozen=True)
-class SerialSteeringConfig:
+class SerialSteeringConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     """``rowpilot bridge-serial`` (docs/bridges.md, docs/protocol-rs232.md)."""
 
     port: str = "/dev/ttyS0"
-    baud: int = 115200
-    rate_hz: float = 50.0  # docs/protocol-rs232.md: 50 Hz default, 10 Hz minimum
-    command_timeout_s: float = 0.1
-    reconnect_initial_s: float = 0.1
-    reconnect_max_s: float = 2.0
-    realtime_priority: int = 0  # as can.realtime_priority
+    baud: Annotated[int, Meta(gt=0, description="a baud rate")] = 115200
+    # docs/protocol-rs232.md: 50 Hz default, 10 Hz minimum
+    rate_hz: Annotated[float, Meta(ge=10.0, le=200.0, description="docs/protocol-rs232.md: 10 Hz minimum")] = 50.0
+    command_timeout_s: Annotated[float, Meta(ge=0.02, le=0.2)] = 0.1
+    reconnect_initial_s: Annotated[float, Meta(ge=0.01, le=10.0)] = 0.1
+    reconnect_max_s: Annotated[float, Meta(ge=0.01, le=60.0)] = 2.0
+    realtime_priority: Annotated[int, Meta(ge=0, le=99, description="0 = normal scheduling, else SCHED_FIFO")] = 0
 
 
-@dataclass(frozen=True)
-class NavigatorConfig:
+class NavigatorConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     """Navigator (docs/navigation.md). ``controller``: a name in
-    services.navigator.controllers.CONTROLLERS; ``mission``: a mission file."""
+    services.navigator.controllers.CONTROLLERS; ``mission``: a mission file.
+    (The RTK float grace is the supervisor's ``rtk_float_grace_s``: one number.)"""
 
     controller: str = "rowpilot"
     mission: str = ""
-    max_fix_age_s: float = 0.35
+    max_fix_age_s: Annotated[float, Meta(gt=0.0, le=5.0)] = 0.35
     # Segment switching: advance early (corner cutting) only within this distance
     # of the segment's end; at most this many segments per fix.
-    switch_window_m: float = 1.0
-    max_segment_advance: int = 4
+    switch_window_m: Annotated[float, Meta(ge=0.0, le=10.0)] = 1.0
+    max_segment_advance: Annotated[int, Meta(ge=1, le=50)] = 4
 
 
-@dataclass(frozen=True)
-class SteeringConfig:
+class SteeringConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     """The steering service (docs/steering.md).
 
     WAS calibration (wheel-angle sensor on the right front kingpin): the true
     wheel angle is ``was_gain * sensor_deg + was_zero_offset_deg``; measured by
     ``rowpilot calibrate was``. ``heading_*``: the tracked sprayer's heading PID
-    (u in %, error in deg). ``monitor_*``: the actuator stuck/runaway monitor.
+    (u in %, error in deg; services/steering/heading_pid.py, built by
+    HeadingPidParams.from_config). ``monitor_*``: the actuator stuck/runaway monitor.
     """
 
-    rate_hz: float = 50.0
-    was_zero_offset_deg: float = 0.0
-    was_gain: float = 1.0
+    rate_hz: Annotated[float, Meta(ge=1.0, le=200.0)] = 50.0
+    was_zero_offset_deg: Annotated[float, Meta(ge=-10.0, le=10.0, description="a worse mounting must be fixed")] = 0.0
+    was_gain: Annotated[float, Meta(ge=0.5, le=2.0)] = 1.0
     # A nav/steer_request older than this (by receipt) is stale: wheeled holds the
     # last set-point in manual, tracked releases both clutches in manual.
-    request_timeout_s: float = 0.5
-    heading_timeout_s: float = 0.25  # 5 periods of the 20 Hz compass
+    request_timeout_s: Annotated[float, Meta(ge=0.05, le=5.0)] = 0.5
+    heading_timeout_s: Annotated[float, Meta(ge=0.05, le=5.0)] = 0.25  # 5 periods of the 20 Hz compass
     # Fitted with sim.tracked in the lockstep simulator (docs/simulation.md, Calibration):
     # a +-10 deg step at 2 km/h overshoots ~15 % and peaks at ~0.55 s (paper: 15.3 %,
-    # 0.54 s). Keep in agreement with services/steering/heading_pid.py HeadingPidParams.
-    heading_kp: float = 10.0
-    heading_ki: float = 0.0
-    heading_kd: float = 0.3
-    heading_integral_limit_pct: float = 30.0
+    # 0.54 s).
+    heading_kp: Annotated[float, Meta(ge=0.0, le=100.0, description="%/deg")] = 10.0
+    heading_ki: Annotated[float, Meta(ge=0.0, le=100.0, description="%/(deg s)")] = 0.0
+    heading_kd: Annotated[float, Meta(ge=0.0, le=100.0, description="% s/deg")] = 0.3
+    heading_integral_limit_pct: Annotated[float, Meta(ge=0.0, le=100.0)] = 30.0
     # docs/steering.md "Small corrections": 0.25 deg + 0.15 deg (was 0.5 + 0.3, which
     # ignored every correction under 0.8 deg: a +-15 cm limit cycle on the rows), and a
     # 30 % flow floor that crosses the clutch's free travel in 0.11 s (was 15 %: 0.22 s).
-    heading_deadband_deg: float = 0.25
-    heading_hysteresis_deg: float = 0.15
-    heading_min_flow_pct: float = 30.0
-    heading_max_flow_pct: float = 100.0
-    heading_derivative_filter_s: float = 0.05
-    monitor_error_deg: float = 2.0
-    monitor_stuck_motion_deg: float = 0.5
-    monitor_stuck_window_s: float = 1.0
-    monitor_ramp_margin_s: float = 0.5
-    monitor_runaway_away_deg: float = 3.0
-    monitor_runaway_window_s: float = 0.5
-    monitor_reversal_s: float = 0.2
-    monitor_tracking_lag_s: float = 0.3
+    heading_deadband_deg: Annotated[float, Meta(ge=0.0, le=10.0)] = 0.25
+    heading_hysteresis_deg: Annotated[float, Meta(ge=0.0, le=5.0)] = 0.15
+    heading_min_flow_pct: Annotated[float, Meta(ge=0.0, le=100.0)] = 30.0
+    heading_max_flow_pct: Annotated[float, Meta(gt=0.0, le=100.0)] = 100.0
+    heading_derivative_filter_s: Annotated[float, Meta(ge=0.0, le=1.0)] = 0.05
+    monitor_error_deg: Annotated[float, Meta(ge=0.5, le=20.0)] = 2.0
+    monitor_stuck_motion_deg: Annotated[float, Meta(gt=0.0, le=5.0)] = 0.5
+    monitor_stuck_window_s: Annotated[float, Meta(ge=0.1, le=10.0)] = 1.0
+    monitor_ramp_margin_s: Annotated[float, Meta(ge=0.0, le=10.0)] = 0.5
+    monitor_runaway_away_deg: Annotated[float, Meta(ge=0.5, le=20.0)] = 3.0
+    monitor_runaway_window_s: Annotated[float, Meta(ge=0.05, le=5.0)] = 0.5
+    monitor_reversal_s: Annotated[float, Meta(ge=0.0, le=2.0)] = 0.2
+    monitor_tracking_lag_s: Annotated[float, Meta(ge=0.0, le=2.0)] = 0.3
 
 
-@dataclass(frozen=True)
-class SupervisorConfig:
-    """Safety thresholds (DESIGN.md, Safety rules; wheeled-steering.md override)."""
+class SupervisorConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Safety thresholds (DESIGN.md, Safety rules; wheeled-steering.md override).
 
-    torque_threshold_mv: float = 800.0
-    status_timeout_s: float = 0.2
-    stale_periods: float = 3.0
-    rtk_float_grace_s: float = 2.0
-    safe_distance_m: float = 0.3
+    Every one has a finite upper bound: no value in a file turns a rule off.
+    """
+
+    torque_threshold_mv: Annotated[float, Meta(gt=0.0, le=5000.0)] = 800.0
+    status_timeout_s: Annotated[float, Meta(gt=0.0, le=5.0)] = 0.2
+    # Stale = older than this many periods of the stream (gnss at gnss.rate_hz, ...).
+    stale_periods: Annotated[float, Meta(ge=1.0, le=20.0)] = 3.0
+    # RTK float is tolerated this long, by the supervisor and the navigator alike.
+    rtk_float_grace_s: Annotated[float, Meta(ge=0.0, le=10.0)] = 2.0
+    safe_distance_m: Annotated[float, Meta(gt=0.0, le=5.0)] = 0.3
     # On headland segments and turns (no tree rows beside the path) the corridor
     # is the headland's: a wider limit (assumed: 1 m inside an 8 m headland).
-    headland_safe_distance_m: float = 1.0
-    min_speed_mps: float = 0.1
-    max_speed_mps: float = 4.0
-    grant_ttl_s: float = 0.2
-    mode_rate_hz: float = 50.0
-    event_log: str = "rowpilot-events.jsonl"
-    event_log_max_bytes: int = 10_000_000
+    headland_safe_distance_m: Annotated[float, Meta(gt=0.0, le=5.0)] = 1.0
+    min_speed_mps: Annotated[float, Meta(ge=0.0, le=15.0)] = 0.1
+    max_speed_mps: Annotated[float, Meta(gt=0.0, le=15.0)] = 4.0
+    grant_ttl_s: Annotated[float, Meta(gt=0.0, le=0.2, description="the bridge's 200 ms rule")] = 0.2
+    mode_rate_hz: Annotated[float, Meta(ge=20.0, le=1000.0, description="DESIGN.md: at least 20 Hz")] = 50.0
+    event_log: Annotated[str, Meta(pattern=_NON_BLANK, description="a non-empty path")] = "rowpilot-events.jsonl"
+    event_log_max_bytes: Annotated[int, Meta(ge=4096)] = 10_000_000
     # Engage only with the driver's hands off: below the +-400 mV a steering
     # driver produces (wheeled-steering.md "Driver override"; the PVED-CL waits
     # for "not intended to steer" likewise). Must not exceed torque_threshold_mv.
-    engage_torque_max_mv: float = 200.0
+    engage_torque_max_mv: Annotated[float, Meta(gt=0.0, le=5000.0)] = 200.0
     # After engaging, the ECU / controller may report manual this long before it
     # counts as a disagreeing mode (DESIGN.md "an ECU mode that disagrees").
-    ecu_settle_s: float = 0.3
+    ecu_settle_s: Annotated[float, Meta(ge=0.0, le=2.0)] = 0.3
     # Speed below min_speed_mps (or unknown) is tolerated this long in auto
     # (a slow headland turn); above max_speed_mps trips at once.
-    low_speed_grace_s: float = 2.0
+    low_speed_grace_s: Annotated[float, Meta(ge=0.0, le=60.0)] = 2.0
     # Services whose health/<name> liveliness token must be present; empty = the
     # vehicle kind's set (services.supervisor.core.DEFAULT_REQUIRED_SERVICES).
-    required_services: tuple[str, ...] = ()
+    required_services: Annotated[
+        tuple[Annotated[str, Meta(pattern=_SERVICE_NAME, description="a service name (no spaces or * $ / ? #)")], ...],
+        Meta(description="a list of service names"),
+    ] = ()
+
+    def __post_init__(self) -> None:
+        # Rules across keys.
+        if not self.min_speed_mps < self.max_speed_mps:
+            raise InvalidValue("min_speed_mps", self.min_speed_mps,
+                               f"below supervisor.max_speed_mps = {self.max_speed_mps!r}")
+        if self.engage_torque_max_mv > self.torque_threshold_mv:
+            raise InvalidValue("engage_torque_max_mv", self.engage_torque_max_mv,
+                               f"at most supervisor.torque_threshold_mv = {self.torque_threshold_mv!r}")
 
 
-@dataclass(frozen=True)
-class LaunchConfig:
+class LaunchConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     """What ``rowpilot up`` starts."""
 
     services: tuple[str, ...] = ()
 
 
-@dataclass(frozen=True)
-class VehicleConfig:
+class VehicleConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """The whole file: ``id`` and ``kind`` from its ``[vehicle]`` table, one field per section."""
+
     id: str
     kind: VehicleKind
     zenoh: ZenohSettings = ZenohSettings()
@@ -258,82 +307,7 @@ class VehicleConfig:
     launch: LaunchConfig = LaunchConfig()
 
 
-# Range checks beyond the type: (dotted key) -> (predicate, what it must be).
-_CHECKS: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
-    "wheeled.wheelbase_m": (lambda v: 0.5 <= v <= 10.0, "between 0.5 and 10 m"),
-    "wheeled.kingpin_track_m": (lambda v: 0.3 <= v <= 5.0, "between 0.3 and 5 m"),
-    "wheeled.max_wheel_angle_deg": (lambda v: 0.0 < v <= 40.0, "in (0, 40] deg (the ECU protocol's range)"),
-    "wheeled.min_turn_radius_m": (lambda v: v > 0.0, "positive"),
-    "tracked.track_distance_m": (lambda v: 0.2 <= v <= 5.0, "between 0.2 and 5 m"),
-    "gnss.baud": (lambda v: v > 0, "a positive baud rate"),
-    "gnss.rate_hz": (lambda v: 0.0 < v <= 100.0, "in (0, 100] Hz"),
-    "gnss.origin_lat_deg": (lambda v: math.isnan(v) or -90.0 <= v <= 90.0, "a latitude in [-90, 90]"),
-    "gnss.origin_lon_deg": (lambda v: math.isnan(v) or -180.0 <= v <= 180.0, "a longitude in [-180, 180]"),
-    "compass.baud": (lambda v: v > 0, "a positive baud rate"),
-    "compass.rate_hz": (lambda v: 0.0 < v <= 100.0, "in (0, 100] Hz"),
-    "can.bitrate": (lambda v: 10_000 <= v <= 1_000_000, "between 10 kbit/s and 1 Mbit/s"),
-    "can.interface": (lambda v: bool(v.strip()), "a python-can interface name"),
-    "can.channel": (lambda v: bool(v.strip()), "a non-empty channel"),
-    "can.rate_hz": (lambda v: 10.0 <= v <= 200.0, "in [10, 200] Hz (the ECU times out after 200 ms)"),
-    "can.command_timeout_s": (lambda v: 0.02 <= v <= 0.2, "in [0.02, 0.2] s"),
-    "can.reconnect_initial_s": (lambda v: 0.01 <= v <= 10.0, "in [0.01, 10] s"),
-    "can.reconnect_max_s": (lambda v: 0.01 <= v <= 60.0, "in [0.01, 60] s"),
-    "can.slcan_sleep_after_open_s": (lambda v: 0.0 <= v <= 5.0, "in [0, 5] s"),
-    "can.realtime_priority": (lambda v: 0 <= v <= 99, "0 (normal scheduling) or a SCHED_FIFO priority 1..99"),
-    "serial_steering.baud": (lambda v: v > 0, "a positive baud rate"),
-    "serial_steering.rate_hz": (lambda v: 10.0 <= v <= 200.0, "in [10, 200] Hz (docs/protocol-rs232.md: 10 Hz minimum)"),
-    "serial_steering.command_timeout_s": (lambda v: 0.02 <= v <= 0.2, "in [0.02, 0.2] s"),
-    "serial_steering.reconnect_initial_s": (lambda v: 0.01 <= v <= 10.0, "in [0.01, 10] s"),
-    "serial_steering.reconnect_max_s": (lambda v: 0.01 <= v <= 60.0, "in [0.01, 60] s"),
-    "serial_steering.realtime_priority": (lambda v: 0 <= v <= 99, "0 (normal scheduling) or a SCHED_FIFO priority 1..99"),
-    "navigator.max_fix_age_s": (lambda v: 0.0 < v <= 5.0, "in (0, 5] s"),
-    "navigator.switch_window_m": (lambda v: 0.0 <= v <= 10.0, "in [0, 10] m"),
-    "navigator.max_segment_advance": (lambda v: 1 <= v <= 50, "between 1 and 50"),
-    "steering.rate_hz": (lambda v: 1.0 <= v <= 200.0, "in [1, 200] Hz"),
-    "steering.was_gain": (lambda v: 0.5 <= v <= 2.0, "between 0.5 and 2"),
-    "steering.was_zero_offset_deg": (lambda v: -10.0 <= v <= 10.0, "within +-10 deg (a worse mounting must be fixed)"),
-    "steering.request_timeout_s": (lambda v: 0.05 <= v <= 5.0, "in [0.05, 5] s"),
-    "steering.heading_timeout_s": (lambda v: 0.05 <= v <= 5.0, "in [0.05, 5] s"),
-    "steering.heading_kp": (lambda v: 0.0 <= v <= 100.0, "in [0, 100] %/deg"),
-    "steering.heading_ki": (lambda v: 0.0 <= v <= 100.0, "in [0, 100] %/(deg s)"),
-    "steering.heading_kd": (lambda v: 0.0 <= v <= 100.0, "in [0, 100] % s/deg"),
-    "steering.heading_integral_limit_pct": (lambda v: 0.0 <= v <= 100.0, "in [0, 100] %"),
-    "steering.heading_deadband_deg": (lambda v: 0.0 <= v <= 10.0, "in [0, 10] deg"),
-    "steering.heading_hysteresis_deg": (lambda v: 0.0 <= v <= 5.0, "in [0, 5] deg"),
-    "steering.heading_min_flow_pct": (lambda v: 0.0 <= v <= 100.0, "in [0, 100] %"),
-    "steering.heading_max_flow_pct": (lambda v: 0.0 < v <= 100.0, "in (0, 100] %"),
-    "steering.heading_derivative_filter_s": (lambda v: 0.0 <= v <= 1.0, "in [0, 1] s"),
-    "steering.monitor_error_deg": (lambda v: 0.5 <= v <= 20.0, "in [0.5, 20] deg"),
-    "steering.monitor_stuck_motion_deg": (lambda v: 0.0 < v <= 5.0, "in (0, 5] deg"),
-    "steering.monitor_stuck_window_s": (lambda v: 0.1 <= v <= 10.0, "in [0.1, 10] s"),
-    "steering.monitor_ramp_margin_s": (lambda v: 0.0 <= v <= 10.0, "in [0, 10] s"),
-    "steering.monitor_runaway_away_deg": (lambda v: 0.5 <= v <= 20.0, "in [0.5, 20] deg"),
-    "steering.monitor_runaway_window_s": (lambda v: 0.05 <= v <= 5.0, "in [0.05, 5] s"),
-    "steering.monitor_reversal_s": (lambda v: 0.0 <= v <= 2.0, "in [0, 2] s"),
-    "steering.monitor_tracking_lag_s": (lambda v: 0.0 <= v <= 2.0, "in [0, 2] s"),
-    "supervisor.torque_threshold_mv": (lambda v: 0.0 < v <= 5000.0, "in (0, 5000] mV"),
-    "supervisor.status_timeout_s": (lambda v: 0.0 < v <= 5.0, "in (0, 5] s"),
-    "supervisor.stale_periods": (lambda v: v >= 1.0, "at least 1"),
-    "supervisor.rtk_float_grace_s": (lambda v: v >= 0.0, "non-negative"),
-    "supervisor.safe_distance_m": (lambda v: v > 0.0, "positive"),
-    "supervisor.headland_safe_distance_m": (lambda v: v > 0.0, "positive"),
-    "supervisor.grant_ttl_s": (lambda v: 0.0 < v <= 0.2, "in (0, 0.2] s (the bridge's 200 ms rule)"),
-    "supervisor.mode_rate_hz": (lambda v: v >= 20.0, "at least 20 Hz (DESIGN.md)"),
-    "supervisor.min_speed_mps": (lambda v: v >= 0.0, "non-negative"),
-    "supervisor.max_speed_mps": (lambda v: 0.0 < v <= 15.0, "in (0, 15] m/s"),
-    "supervisor.event_log": (lambda v: bool(v.strip()), "a non-empty path"),
-    "supervisor.event_log_max_bytes": (lambda v: v >= 4096, "at least 4096 bytes"),
-    "supervisor.engage_torque_max_mv": (lambda v: 0.0 < v <= 5000.0, "in (0, 5000] mV"),
-    "supervisor.ecu_settle_s": (lambda v: 0.0 <= v <= 2.0, "in [0, 2] s"),
-    "supervisor.low_speed_grace_s": (lambda v: 0.0 <= v <= 60.0, "in [0, 60] s"),
-    "supervisor.required_services": (
-        lambda v: all(bool(s) and not set(s) & set("*$/?# ") for s in v),
-        "a list of service names (no spaces or key metacharacters)",
-    ),
-    "zenoh.lease_ms": (lambda v: v == 0 or v >= 100, "0 (Zenoh default) or at least 100 ms"),
-}
-
-T = TypeVar("T")
+T = TypeVar("T", bound=msgspec.Struct)
 
 
 def load_vehicle_config(path: str | Path) -> VehicleConfig:
@@ -356,24 +330,24 @@ def vehicle_config_from_dict(data: dict[str, Any], source: str = "<config>") -> 
     The ``[vehicle]`` table carries ``id`` and ``kind``; every other table maps to
     the section of the same name.
     """
-    data = dict(data)
-    vehicle = data.pop("vehicle", None)
+    flat = dict(data)
+    vehicle = flat.pop("vehicle", None)
     if not isinstance(vehicle, dict):
         raise ConfigError(f"{source}: missing [vehicle] table with 'id' and 'kind'")
-    flat = dict(data)
     for key in ("id", "kind"):
         if key not in vehicle:
             raise ConfigError(f"{source}: vehicle.{key} is required")
     extra = set(vehicle) - {"id", "kind"}
     if extra:
         raise ConfigError(f"{source}: vehicle: unknown key(s) {', '.join(sorted(extra))}")
-    flat["id"] = vehicle["id"]
     try:
-        flat["kind"] = VehicleKind(vehicle["kind"])
+        VehicleKind(vehicle["kind"])
     except ValueError as err:
         allowed = ", ".join(repr(k.value) for k in VehicleKind)
         raise ConfigError(f"{source}: vehicle.kind = {vehicle['kind']!r} must be one of {allowed}") from err
-    cfg = _build(VehicleConfig, flat, source, "")
+    flat["id"] = vehicle["id"]
+    flat["kind"] = vehicle["kind"]
+    cfg = _convert(flat, VehicleConfig, source)
     try:
         validate_vehicle_id(cfg.id)
     except InvalidKeyError as err:
@@ -390,80 +364,134 @@ def default_vehicle_config(vehicle: str, kind: VehicleKind = VehicleKind.TRACKED
     return VehicleConfig(id=vehicle, kind=kind)
 
 
-def replace_section(cfg: T, **changes: Any) -> T:
-    """``dataclasses.replace`` for config objects (CLI overrides)."""
-    return dataclasses.replace(cfg, **changes)  # type: ignore[type-var]
+def replace_section(cfg: T, *, source: str = "override", **changes: Any) -> T:
+    """``cfg`` (the VehicleConfig or one section) with ``changes`` (CLI overrides),
+    checked against the declaration as a file is: a ConfigError names ``source``
+    and the dotted key. ``replace_section(cfg)`` checks ``cfg`` as it is."""
+    data = msgspec.to_builtins(cfg)
+    data.update(msgspec.to_builtins(changes))
+    return _convert(data, type(cfg), source)
 
 
-def _build(cls: type[T], data: Any, source: str, prefix: str) -> T:
-    where = prefix.rstrip(".") or "top level"
-    if not isinstance(data, dict):
-        raise ConfigError(f"{source}: [{where}] must be a table, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    unknown = set(data) - set(fields)
-    if unknown:
-        raise ConfigError(
-            f"{source}: unknown key(s) {', '.join(prefix + k for k in sorted(unknown))}"
-            f" (known: {', '.join(sorted(fields))})"
-        )
-    values: dict[str, Any] = {}
-    for name, f in fields.items():
-        dotted = prefix + name
-        if name not in data:
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-                raise ConfigError(f"{source}: {dotted} is required")
-            continue
-        values[name] = _convert(hints[name], data[name], source, dotted)
-        check = _CHECKS.get(dotted)
-        if check is not None and not check[0](values[name]):
-            raise ConfigError(f"{source}: {dotted} = {data[name]!r} must be {check[1]}")
-    return cls(**values)
+# -- msgspec's errors, as one line naming the file and the dotted key --------------------
 
 
-def _convert(tp: Any, value: Any, source: str, dotted: str) -> Any:
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        return _build(tp, value, source, dotted + ".")
-    if origin in (typing.Union, types.UnionType):
-        errors = []
-        for arg in typing.get_args(tp):
-            if arg is type(None):
-                if value is None:
-                    return None
-                continue
-            try:
-                return _convert(arg, value, source, dotted)
-            except ConfigError as err:
-                errors.append(str(err))
-        raise ConfigError(errors[0] if errors else f"{source}: {dotted}: bad value {value!r}")
-    if origin is tuple:
-        if not isinstance(value, list):
-            raise ConfigError(f"{source}: {dotted} must be a list, got {type(value).__name__} {value!r}")
-        (item_tp, _ellipsis) = typing.get_args(tp)
-        return tuple(_convert(item_tp, v, source, f"{dotted}[{i}]") for i, v in enumerate(value))
-    if isinstance(tp, type) and issubclass(tp, enum.Enum):
-        if isinstance(value, tp):
-            return value
+def _convert(data: dict[str, Any], cls: type[T], source: str) -> T:
+    try:
+        return msgspec.convert(data, cls)
+    except msgspec.ValidationError as err:
+        raise ConfigError(_describe_error(err, data, cls, source)) from err
+
+
+@functools.cache
+def _section_names() -> dict[type, str]:
+    return {f.type: f.name for f in msgspec.structs.fields(VehicleConfig) if isinstance(f.type, type)}
+
+
+_AT = re.compile(r"^(?P<text>.*) - at `\$(?P<path>[^`]*)`$", re.DOTALL)
+_STEP = re.compile(r"\.([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]")
+_UNITS = {"s": "s", "ms": "ms", "m": "m", "mv": "mV", "hz": "Hz", "deg": "deg", "pct": "%", "mps": "m/s",
+          "periods": "periods", "bytes": "bytes"}
+_TOML_TYPES = {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "a list",
+               dict: "a table"}
+
+
+def _describe_error(err: msgspec.ValidationError, data: Any, cls: type, source: str) -> str:
+    match = _AT.match(str(err))
+    text, path = (match["text"], match["path"]) if match else (str(err), "")
+    steps: list[str | int] = [name if name else int(index) for name, index in _STEP.findall(path)]
+    section = _section_names().get(cls)  # a section converted on its own (replace_section)
+    names = ([section] if section else []) + steps
+    dotted = "".join(f"[{s}]" if isinstance(s, int) else f".{s}" for s in names).lstrip(".")
+    if dotted in ("id", "kind"):
+        dotted = f"vehicle.{dotted}"
+    info, description = _type_at(msgspec.inspect.type_info(cls), steps)
+    value = _value_at(data, steps)
+
+    cause = err.__cause__
+    if isinstance(cause, InvalidValue):  # a section's own rule (__post_init__)
+        return f"{source}: {dotted}.{cause.key} = {cause.value!r} must be {cause.what}"
+    if text.startswith("Object contains unknown field") and isinstance(info, msgspec.inspect.StructType) \
+            and isinstance(value, dict):
+        fields = {f.name for f in info.fields}
+        known = sorted(fields - {"id", "kind"} if info.cls is VehicleConfig else fields)
+        at = f"{dotted}." if dotted else ""
+        keys = ", ".join(at + k for k in sorted(set(value) - fields))
+        return f"{source}: unknown key(s) {keys} (known: {', '.join(known)})"
+    missing = re.match(r"Object missing required field `([^`]*)`", text)
+    if missing:
+        return f"{source}: {dotted + '.' if dotted else ''}{missing[1]} is required"
+    if info is None:  # not expected: msgspec named a path this module cannot follow
+        return f"{source}: {dotted}: {text}"
+    key = next((s for s in reversed(steps) if isinstance(s, str)), "")
+    got = ""
+    if text.startswith("Expected `") and ", got `" in text:
+        got = f" ({_TOML_TYPES.get(type(value), type(value).__name__)})"
+    return f"{source}: {dotted} = {value!r}{got} must be {_what(info, description, key)}"
+
+
+def _type_at(info: Any, steps: list[str | int]) -> tuple[Any, str]:
+    """The declared type at ``steps`` below ``info`` and the nearest description."""
+    description = ""
+    for step in [None, *steps]:
+        if isinstance(step, str) and isinstance(info, msgspec.inspect.StructType):
+            found = [f.type for f in info.fields if f.name == step]
+            if not found:
+                return None, ""
+            info, description = found[0], ""
+        elif isinstance(step, int) and isinstance(info, (msgspec.inspect.VarTupleType, msgspec.inspect.ListType)):
+            info = info.item_type
+        elif step is not None:
+            return None, ""
+        while isinstance(info, msgspec.inspect.Metadata):
+            description = (info.extra_json_schema or {}).get("description", description)
+            info = info.type
+    return info, description
+
+
+def _value_at(data: Any, steps: list[str | int]) -> Any:
+    for step in steps:
         try:
-            return tp(value)
-        except ValueError as err:
-            allowed = ", ".join(repr(m.value) for m in tp)
-            raise ConfigError(f"{source}: {dotted} = {value!r} must be one of {allowed}") from err
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{source}: {dotted} must be true or false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{source}: {dotted} must be an integer, got {type(value).__name__} {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{source}: {dotted} must be a number, got {type(value).__name__} {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{source}: {dotted} must be a string, got {type(value).__name__} {value!r}")
-        return value
-    raise ConfigError(f"{source}: {dotted}: unsupported config type {tp!r}")  # a bug in this module
+            data = data[step]
+        except (KeyError, IndexError, TypeError):
+            return None
+    return data
+
+
+def _what(info: Any, description: str, key: str) -> str:
+    """What a value of the declared type ``info`` must be, in words."""
+    if isinstance(info, (msgspec.inspect.FloatType, msgspec.inspect.IntType)):
+        noun = "a number" if isinstance(info, msgspec.inspect.FloatType) else "an integer"
+        limits = _range_text(info, _UNITS.get(key.rsplit("_", 1)[-1], ""))
+        if not limits:
+            return description or noun
+        return f"{noun} {limits}" + (f" ({description})" if description else "")
+    if isinstance(info, msgspec.inspect.EnumType):
+        return "one of " + ", ".join(repr(m.value) for m in info.cls)
+    if isinstance(info, msgspec.inspect.BoolType):
+        return "true or false"
+    if isinstance(info, msgspec.inspect.StrType):
+        return description or "a string"
+    if isinstance(info, (msgspec.inspect.VarTupleType, msgspec.inspect.ListType)):
+        return description or "a list"
+    if isinstance(info, msgspec.inspect.StructType):
+        return "a table"
+    return description or type(info).__name__
+
+
+def _range_text(info: Any, unit: str) -> str:
+    unit = f" {unit}" if unit else ""
+    low = info.gt if info.gt is not None else info.ge
+    high = info.lt if info.lt is not None else info.le
+    if low is not None and high is not None:
+        return (f"in {'(' if info.gt is not None else '['}{_number(low)}, {_number(high)}"
+                f"{')' if info.lt is not None else ']'}{unit}")
+    if low is not None:
+        return f"{'above' if info.gt is not None else 'at least'} {_number(low)}{unit}"
+    if high is not None:
+        return f"{'below' if info.lt is not None else 'at most'} {_number(high)}{unit}"
+    return ""
+
+
+def _number(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else repr(float(x))

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 import logging
 import signal
 import sys
@@ -28,7 +27,7 @@ from rowpilot.protocol.keys import KeySpace
 from rowpilot.protocol.messages import VehicleKind
 from rowpilot.services.runtime import config as cfgmod
 from rowpilot.services.runtime.bus import Bus, Sample, ZenohBus
-from rowpilot.services.runtime.config import VehicleConfig, ZenohMode
+from rowpilot.services.runtime.config import VehicleConfig, ZenohMode, replace_section
 from rowpilot.services.runtime.diagnostics import Diagnostics
 from rowpilot.services.runtime.errors import ConfigError, ServiceError
 
@@ -94,19 +93,19 @@ def resolve_config(args: argparse.Namespace, *, default_kind: VehicleKind = Vehi
     if args.config:
         cfg = cfgmod.load_vehicle_config(args.config)
         if args.vehicle:
-            cfg = dataclasses.replace(cfg, id=cfgmod.default_vehicle_config(args.vehicle).id)
+            cfg = replace_section(cfg, id=cfgmod.default_vehicle_config(args.vehicle).id)
     else:
         cfg = cfgmod.default_vehicle_config(args.vehicle or default_vehicle, default_kind)
     z = cfg.zenoh
     if args.connect is not None:
-        z = dataclasses.replace(z, connect=tuple(args.connect))
+        z = replace_section(z, connect=tuple(args.connect))
     if args.listen is not None:
-        z = dataclasses.replace(z, listen=tuple(args.listen))
+        z = replace_section(z, listen=tuple(args.listen))
     if args.zenoh_mode is not None:
-        z = dataclasses.replace(z, mode=ZenohMode(args.zenoh_mode))
+        z = replace_section(z, mode=ZenohMode(args.zenoh_mode))
     if args.zenoh_config is not None:
-        z = dataclasses.replace(z, config_file=args.zenoh_config)
-    return dataclasses.replace(cfg, zenoh=z)
+        z = replace_section(z, config_file=args.zenoh_config)
+    return replace_section(cfg, zenoh=z)
 
 
 def setup_logging(level: str) -> None:
