@@ -47,7 +47,6 @@ from rowpilot.protocol.steering_gate import (
     SteeringGate,
     can_frame_data,
     link_down_status,
-    override_reason,
     steer_status_from_ecu,
 )
 from rowpilot.services.runtime.bus import Inbox, Overflow, Sample
@@ -463,12 +462,10 @@ class CanBridge:
     def _local_trip(self, status: EcuStatus, received: float) -> None:
         """Second line of defence: an override in the status ends auto from this
         callback, latched until a new engagement (docs/bridges.md)."""
-        reason = override_reason(status, self.torque_threshold_mv)
-        if reason is None:
+        trip = self.gate.on_ecu_status(status, self.torque_threshold_mv)
+        if trip is None or not (trip.grant_dropped or self._sent_auto):
             return
-        tripped = self.gate.trip()
-        if not (tripped or self._sent_auto):
-            return
+        reason = trip.reason
         self._transmit(self.gate.decide(self.ctx.clock()))
         self.ctx.diag.count("local_trips")
         self._trip_alarm.raise_(f"bridge tripped: {reason}", received)

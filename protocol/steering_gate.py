@@ -67,6 +67,7 @@ __all__ = [
     "GateParams",
     "Grant",
     "GrantKeeper",
+    "LocalTrip",
     "MANUAL_HOST_COMMAND",
     "MANUAL_VALVE_COMMAND",
     "SteeringGate",
@@ -283,6 +284,14 @@ class Decision:
     reason: DenyReason | None = None
 
 
+@dataclass(frozen=True)
+class LocalTrip:
+    """A 0x006 ended auto: why, and whether a grant was held (False: already manual)."""
+
+    reason: str
+    grant_dropped: bool
+
+
 class SteeringGate:
     """Everything a bridge decides, fed with what it receives."""
 
@@ -300,6 +309,14 @@ class SteeringGate:
     def trip(self) -> bool:
         """Local trip (torque / override): drop and latch the grant."""
         return self.grants.trip()
+
+    def on_ecu_status(self, status: EcuStatus, threshold_mv: float) -> LocalTrip | None:
+        """The second line of defence on every 0x006: an override trips the gate at
+        once (the caller sends the manual frame from the same callback)."""
+        reason = override_reason(status, threshold_mv)
+        if reason is None:
+            return None
+        return LocalTrip(reason, self.grants.trip())
 
     def link_lost(self) -> None:
         """The adapter or port failed: what was granted before is not resumed."""

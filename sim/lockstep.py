@@ -55,29 +55,49 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
-import msgspec
 import numpy as np
 
-from rowpilot.protocol.steering_gate import Decision, can_frame_data, serial_message
 from rowpilot.protocol import steering_serial as rs
+from rowpilot.protocol.angles import wrap_deg
 from rowpilot.protocol.errors import CanCodecError
-from rowpilot.protocol.messages import GgaFixQuality, Mode, SteerCommand, SteerRequest, ValveDirection, VehicleKind
+from rowpilot.protocol.messages import (
+    CompassAttitude,
+    GgaFixQuality,
+    GnssFix,
+    GnssHeading,
+    Mode,
+    NavEvent,
+    SteerRequest,
+    SteerStatus,
+    SupervisorMode,
+    ValveDirection,
+    VehicleKind,
+)
 from rowpilot.protocol.steering_can import HOST_TO_ECU_ID, EcuMode, HostCommand, decode_ecu_status, encode_host_command
+from rowpilot.protocol.steering_gate import (
+    GateParams,
+    SteeringGate,
+    can_frame_data,
+    serial_message,
+    steer_status_from_controller,
+    steer_status_from_ecu,
+)
 from rowpilot.services.navigator.controllers import VehicleModel, make_controller
-from rowpilot.services.navigator.core import NavFix, Navigator, NavigatorParams, RowStats, control_point_from_antenna
+from rowpilot.services.navigator.core import Navigator, NavigatorNode, NavigatorParams, RowStats
 from rowpilot.services.navigator.paths import Path, SegmentKind
 from rowpilot.services.navigator.plans import FieldPlan, PlanParams, Side, plan_field
 from rowpilot.services.runtime.config import VehicleConfig, default_vehicle_config, replace_section
 from rowpilot.services.steering.core import (
     ActuatorMonitor,
     TrackedSteering,
-    heading_pid_params_from_config,
     WheeledSteering,
+    WheeledSteeringNode,
+    heading_pid_params_from_config,
     monitor_params_from_config,
     tracked_params_from_config,
     wheeled_params_from_config,
 )
-from rowpilot.protocol.angles import wrap_deg
+from rowpilot.services.supervisor.core import LastRun, Outputs, Supervisor, SupervisorParams
 from rowpilot.sim import tracked, wheeled
 from rowpilot.sim.assembly import SimSettings, antenna_position
 from rowpilot.sim.compass_emulator import TcmEmulatorParams
@@ -175,7 +195,7 @@ class GnssErrorModel:
         self._sigma = np.array([h / math.sqrt(2.0), h / math.sqrt(2.0), v])
 
     def measure(self, t_s: float, east_m: float, north_m: float, heading_deg: float,
-                speed_mps: float) -> GnssMeasurement:
+                speed_mps: float, quality: int = int(GgaFixQuality.RTK_FIXED)) -> GnssMeasurement:
         p = self.params
         if p.noise:
             dt_s = 1.0 / p.rate_hz if self._last_t is None else max(t_s - self._last_t, 1e-6)
@@ -184,7 +204,7 @@ class GnssErrorModel:
             self._err = phi * self._err + self._sigma * math.sqrt(1.0 - phi * phi) * self._rng.standard_normal(3)
             heading_deg += self._rng.normal(0.0, p.heading_noise_deg)
         return GnssMeasurement(east_m + float(self._err[0]), north_m + float(self._err[1]), heading_deg % 360.0,
-                               max(speed_mps, 0.0), int(GgaFixQuality.RTK_FIXED))
+                               max(speed_mps, 0.0), quality)
 
 
 class CompassModel:
@@ -234,6 +254,10 @@ class LockstepSettings:
     # stayed within this of the turn's path and no deeper than the headland.
     turn_corridor_m: float = 0.5
     max_time_s: float = 0.0  # 0: twice the plan's driving time + 60 s
+    # True: the supervisor's core grants auto (engage preconditions, trips) as on the
+    # vehicle; False: a standing grant (StandingGrant), for studies that must steer
+    # whatever the rules say (an acquisition from outside the safe distance).
+    supervisor: bool = True
     trace: bool = False
 
     @property
@@ -286,11 +310,23 @@ class RunResult:
     trace: Trace | None = None
     valve_switches: int = 0  # tracked: changes of the 5/2 valves' state
     pump_duty: float = 0.0  # tracked: share of the time the air pump ran
+    decisions: tuple["DecisionRecord", ...] = ()  # engagements, trips, nav events, in order
 
     @property
     def speedup(self) -> float:
         """Simulated seconds per second of CPU time (x real time on one core)."""
         return self.sim_time_s / self.cpu_time_s if self.cpu_time_s > 0.0 else math.inf
+
+    @property
+    def trips(self) -> tuple["DecisionRecord", ...]:
+        """The supervisor's drops to manual before the mission completed."""
+        out = []
+        for d in self.decisions:
+            if d.source == "navigator" and d.what == "mission_complete":
+                break
+            if d.source == "supervisor" and d.what == "manual":
+                out.append(d)
+        return tuple(out)
 
     @property
     def turns_ok(self) -> bool:
@@ -383,7 +419,7 @@ class _Rig:
 
 
 class _Tracked:
-    """The sprayer: plant, emulated ATmega128, steering core, serial bridge."""
+    """The sprayer: plant, emulated ATmega128, steering core, serial bridge's gate."""
 
     kind = VehicleKind.TRACKED
 
@@ -407,14 +443,14 @@ class _Tracked:
             TrackedControllerParams(loop_period_s=period - _LOOP_PERIOD_EPSILON_S))
         self.loop_period_s = period
         self.steering = TrackedSteering(tracked_params_from_config(rig.cfg))
-        self.command_timeout_s = rig.cfg.serial_steering.command_timeout_s
-        self._command: tuple[SteerCommand, float] | None = None
-        self._engaged = False
+        self.gate = SteeringGate(GateParams(VehicleKind.TRACKED, rig.cfg.serial_steering.command_timeout_s))
+        self._framer = rs.SerialFramer()
         self._pending: tuple[rs.SteerSetpoint | rs.ValveCommand, float] | None = None
         self._delivered_mode: rs.ControllerMode | None = None
         self._seq = 0
         self.own_compass: CompassModel | None = None
         self.valve_switches = 0  # 5/2 valve changes (wear, air): the dead band's purpose
+        self.on_status: Callable[[SteerStatus, float], None] | None = None  # the supervisor's steer/status
 
     # plant
     def advance(self, t_s: float) -> None:
@@ -436,7 +472,7 @@ class _Tracked:
         st = self.state
         return st.x_m, st.y_m, st.heading_deg, st.speed_mps
 
-    # steering service
+    # steering service (services/steering/main.py _run_tracked)
     def on_request(self, request: SteerRequest, now: float) -> None:
         self.steering.on_request(request, now)
 
@@ -444,13 +480,11 @@ class _Tracked:
         self.steering.on_heading(heading_deg, now)
 
     def steering_tick(self, now: float) -> None:
-        self._command = (self.steering.command(now), now)
+        self.gate.on_command(self.steering.command(now), now)
 
-    # serial bridge: 50 Hz, the latest fresh command (docs/bridges.md)
+    # serial bridge: 50 Hz, what the gate decides (docs/bridges.md)
     def bridge_tick(self, now: float) -> None:
-        auto, command = _bridge_decision(self._command, now, self.command_timeout_s, self._engaged)
-        self._engaged = True
-        msg = serial_message(Decision(auto=auto, command=command))
+        msg = serial_message(self.gate.decide(now))
         self._pending = (msg, now)
         if msg.mode is not self._delivered_mode:
             self._deliver()
@@ -483,15 +517,30 @@ class _Tracked:
             self.valve_switches += 1
         self.inputs = replace(self.inputs, direction=drive.direction, flow_pct=drive.flow_pct)
 
+    # the controller's 50 Hz status frame -> the bridge's steer/status
+    def status_tick(self, now: float) -> None:
+        if self.on_status is None:
+            return
+        self.advance(now)
+        pneu = self.state.pneumatics
+        data = self.controller.status_due(now, self.state.heading_deg, pneu.tank_mpa, pneu.pump_on,
+                                          pneu.left_travel, pneu.right_travel)
+        if not data:
+            return
+        for frame in self._framer.feed(data):
+            if isinstance(frame.message, rs.ControllerStatus):
+                self.on_status(steer_status_from_controller(frame.message, now), now)
+
     def schedule(self, sched: _Schedule, phases: dict[str, float]) -> None:
         period = 1.0 / self.rig.cfg.steering.rate_hz
         sched.every(period, phases["steering"], 40, self.steering_tick)
         sched.every(1.0 / self.rig.cfg.serial_steering.rate_hz, phases["bridge"], 50, self.bridge_tick)
         sched.every(self.loop_period_s, phases["controller"], 60, self.controller_tick)
+        sched.every(self.controller.params.status_period_s, phases["controller"], 65, self.status_tick)
 
 
 class _Wheeled:
-    """The tractor: steering chain behind the ECU firmware, steering core, CAN bridge."""
+    """The tractor: steering chain behind the ECU firmware, steering core, CAN bridge's gate."""
 
     kind = VehicleKind.WHEELED
 
@@ -507,13 +556,16 @@ class _Wheeled:
         self.plant = WheeledEcuPlant(self.params, rig.plant_rng, state, wheeled.WheeledInputs(speed_mps=s.speed_mps))
         self.firmware = EcuFirmware(ecu_params_for(self.params, ecu_params))
         self.ecu = EcuSimulation(self.firmware, self.plant)
-        self.steering = WheeledSteering(wheeled_params_from_config(cfg))
-        self.monitor = ActuatorMonitor(monitor_params_from_config(cfg.steering))
-        self.command_timeout_s = cfg.can.command_timeout_s
-        self._command: tuple[SteerCommand, float] | None = None
-        self._engaged = False
+        self.steering = WheeledSteeringNode(WheeledSteering(wheeled_params_from_config(cfg)),
+                                            ActuatorMonitor(monitor_params_from_config(cfg.steering)))
+        self.gate = SteeringGate(GateParams(VehicleKind.WHEELED, cfg.can.command_timeout_s))
+        self.torque_threshold_mv = cfg.supervisor.torque_threshold_mv
         self.t_s = 0.0
-        self.faults: frozenset = frozenset()
+        self.on_status: Callable[[SteerStatus, float], None] | None = None  # the supervisor's steer/status
+
+    @property
+    def faults(self) -> list[str]:
+        return self.steering.faults
 
     def advance(self, t_s: float) -> None:
         """The plant moves only with the ECU's ticks."""
@@ -523,7 +575,7 @@ class _Wheeled:
         return st.x_m, st.y_m, st.heading_deg, self.plant.environment.speed_mps
 
     def on_request(self, request: SteerRequest, now: float) -> None:
-        self.steering.setpoint(request, now)
+        self.steering.on_request(request, now)
 
     def on_compass(self, heading_deg: float, now: float) -> None:
         """The wheeled steering service does not use the compass."""
@@ -538,25 +590,25 @@ class _Wheeled:
         if payload is not None:
             self._on_status(payload, now)
 
+    # bridge-can's receive path (bridge/can_bridge.py _on_frame), then steering's and the supervisor's
     def _on_status(self, payload: bytes, now: float) -> None:
         try:
             status = decode_ecu_status(payload)
         except CanCodecError:
             return
-        sp = self.steering.last_setpoint
-        self.faults = self.monitor.update(sp.ecu_target_deg, sp.rate_radps, status.wheel_angle_deg,
-                                          status.mode is EcuMode.AUTO, now)
+        trip = self.gate.on_ecu_status(status, self.torque_threshold_mv)
+        if trip is not None and trip.grant_dropped:
+            self.ecu.receive(HOST_TO_ECU_ID, can_frame_data(self.gate.decide(now)), now)
+        steer_status = steer_status_from_ecu(status, now)
+        self.steering.on_status(steer_status, now)
+        if self.on_status is not None:
+            self.on_status(steer_status, now)
 
     def steering_tick(self, now: float) -> None:
-        cmd = self.steering.command(now)
-        if self.faults:
-            cmd = _manual_with_faults(cmd, sorted(f.value for f in self.faults))
-        self._command = (cmd, now)
+        self.gate.on_command(self.steering.command(now), now)
 
     def bridge_tick(self, now: float) -> None:
-        auto, command = _bridge_decision(self._command, now, self.command_timeout_s, self._engaged)
-        self._engaged = True
-        self.ecu.receive(HOST_TO_ECU_ID, can_frame_data(Decision(auto=auto, command=command)), now)
+        self.ecu.receive(HOST_TO_ECU_ID, can_frame_data(self.gate.decide(now)), now)
 
     def schedule(self, sched: _Schedule, phases: dict[str, float]) -> None:
         sched.every(self.firmware.params.control_period_s, 0.0, 5, self.ecu_tick)
@@ -564,29 +616,88 @@ class _Wheeled:
         sched.every(1.0 / self.rig.cfg.can.rate_hz, phases["bridge"], 50, self.bridge_tick)
 
 
-def _bridge_decision(held: tuple[SteerCommand, float] | None, now: float, timeout_s: float,
-                     engaged: bool) -> tuple[bool, SteerCommand | None]:
-    """What a bridge sends at a tick: auto with the latest command while it is fresh
-    (bridge/core.py CommandSelector) and it wants auto. The supervisor's grant is
-    taken as held, except that a bridge starts latched: its first frame is manual
-    (the ECU and the ATmega accept auto only after a manual frame)."""
-    fresh = held is not None and 0.0 <= now - held[1] < timeout_s
-    command = held[0] if fresh else None
-    auto = engaged and command is not None and command.mode is Mode.AUTO
-    return auto, command
+class StandingGrant:
+    """A stand-in for the supervisor where a study must steer whatever the safety
+    rules say (a heading step, an acquisition from outside the safe distance): a
+    manual ``supervisor/mode`` at the start (a bridge starts latched), then an auto
+    grant renewed at every tick. Only a stimulus: no rule is evaluated."""
+
+    def __init__(self, ttl_s: float) -> None:
+        self.ttl_s = ttl_s
+        self._started = False
+
+    def mode(self, now: float) -> SupervisorMode:
+        if not self._started:
+            self._started = True
+            return SupervisorMode(stamp=now, mode=Mode.MANUAL, reason="start", seq=0)
+        return SupervisorMode(stamp=now, mode=Mode.AUTO, reason="standing grant", grant_until=now + self.ttl_s, seq=1)
 
 
-def _manual_with_faults(cmd: SteerCommand, faults: list[str]) -> SteerCommand:
-    """steering/main.py: a latched actuator fault turns the command manual."""
-    return msgspec.structs.replace(cmd, mode=Mode.MANUAL, faults=faults)
+# -- decisions, for comparison with the real processes ----------------------------------------
+
+
+@dataclass(frozen=True)
+class DecisionRecord:
+    """One decision of the stack, as the real processes announce it: ``source``
+    "supervisor" (a mode change: ``what`` "auto" or "manual", ``code`` the first
+    alarm code of a trip or the request) or "navigator" (a nav event kind, ``row``)."""
+
+    t_s: float
+    source: str
+    what: str
+    code: str = ""
+    row: int | None = None
+
+
+def supervisor_decision(t_s: float, mode: SupervisorMode) -> DecisionRecord:
+    """A supervisor/mode change as a record: a trip's first alarm code, else the reason's first word."""
+    reason = mode.reason
+    code = reason[len("trip: "):].split(";")[0].split(":")[0].strip() if reason.startswith("trip: ") else (
+        reason.split(" ")[0] if reason else "")
+    return DecisionRecord(t_s, "supervisor", mode.mode.value, code)
+
+
+def navigator_decision(t_s: float, event: NavEvent) -> DecisionRecord:
+    return DecisionRecord(t_s, "navigator", event.kind.value, row=event.row)
+
+
+class Operator:
+    """Who presses engage in a lockstep run: the person in the cab (or the demo).
+
+    Asks for auto once the run is ``engage_after_s`` old and again every
+    ``retry_s`` while the supervisor is in manual (a refused request changes
+    nothing); stops when the mission is complete. Subclasses script a scenario
+    with :meth:`on_nav_event` (e.g. inject a GNSS fault on a row) through
+    :meth:`_Run.set_gnss_quality`.
+    """
+
+    def __init__(self, engage_after_s: float = 0.5, retry_s: float = 0.5) -> None:
+        self.engage_after_s = engage_after_s
+        self.retry_s = retry_s
+        self._next_try = engage_after_s
+
+    def wants_engage(self, now: float) -> bool:
+        if now < self._next_try:
+            return False
+        self._next_try = now + self.retry_s
+        return True
+
+    def on_nav_event(self, run: "_Run", event: NavEvent, now: float) -> None:
+        """A scenario hook (nothing by default)."""
 
 
 # -- the run ------------------------------------------------------------------------------------
 
+SUPERVISOR_TICK_HZ = 50.0
+"""The supervisor's timer in the lockstep: its mode-publication rate (the service
+checks deadlines at 200 Hz and publishes at 50; here both run at 50 Hz, which
+delays a silence trip by at most 15 ms and changes no decision)."""
+
 
 class _Run:
     def __init__(self, plan: FieldPlan, settings: LockstepSettings, cfg: VehicleConfig,
-                 ecu_params: EcuParams | None, tracked_params: tracked.TrackedParams | None) -> None:
+                 ecu_params: EcuParams | None, tracked_params: tracked.TrackedParams | None,
+                 operator: Operator | None = None) -> None:
         self.plan = plan
         self.path: Path = plan.path
         self.settings = settings
@@ -600,11 +711,14 @@ class _Run:
         self.vehicle = (_Tracked(self.rig, tracked_params) if cfg.kind is VehicleKind.TRACKED
                         else _Wheeled(self.rig, ecu_params))
         controller = make_controller(settings.controller, cfg.kind, VehicleModel.from_config(cfg))
-        self.nav = Navigator(NavigatorParams.from_config(cfg.navigator), controller, cfg.kind)
-        self.nav.load(self.path, f"lockstep-{settings.seed}", 0.0)
+        # The navigator service's core, fed as services/navigator/main.py feeds it.
+        self.nav = Navigator(NavigatorParams.from_config(cfg),
+                             controller, cfg.kind)
+        self.node = NavigatorNode(self.nav, self.path, f"lockstep-{settings.seed}", cfg.antenna)
+        self.decisions: list[DecisionRecord] = []
+        self.operator = operator if operator is not None else Operator()
+        self._gnss_quality = int(GgaFixQuality.RTK_FIXED)
         self._gnss: tuple[GnssMeasurement, float] | None = None
-        self._heading: tuple[float, float] | None = None  # (gnss heading, received)
-        self._attitude: tuple[tuple[float, float, float], float] | None = None  # ((heading, pitch, roll), received)
         self._abs_truth: dict[int, float] = {}
         self._abs_measured: dict[int, float] = {}
         self._settled: dict[int, RowStats] = {}
@@ -612,6 +726,52 @@ class _Run:
         self.trace = Trace() if settings.trace else None
         p = plan.params
         self._row_axis = (p.a_east_m, p.a_north_m, p.b_east_m - p.a_east_m, p.b_north_m - p.a_north_m)
+        self._nav_events(self.node.start(0.0), 0.0)
+        # The supervisor's core, or a standing grant (settings.supervisor False).
+        self.supervisor: Supervisor | None = None
+        self.standing: StandingGrant | None = None
+        if settings.supervisor:
+            params = SupervisorParams.from_config(cfg)
+            self.supervisor = Supervisor(params, 0.0)
+            self._supervise(self.supervisor.start(0.0, LastRun.NONE), 0.0)
+            for name in params.required_services:  # every process is up (health/<name> tokens)
+                self._supervise(self.supervisor.on_liveliness(name, True, 0.0), 0.0)
+            self.vehicle.on_status = self._on_steer_status
+        else:
+            self.standing = StandingGrant(cfg.supervisor.grant_ttl_s)
+
+    # scenario controls
+    def set_gnss_quality(self, quality: int) -> None:
+        """What ``sim/control`` ``gnss_quality`` does to the emulated receiver."""
+        self._gnss_quality = int(quality)
+
+    # the supervisor (services/supervisor/main.py: every input, a timer, the engage query)
+    def _supervise(self, out: Outputs, now: float) -> None:
+        if out.mode_changed:
+            self.decisions.append(supervisor_decision(now, out.mode))
+            self.vehicle.gate.on_mode(out.mode, now)
+
+    def _on_steer_status(self, status: SteerStatus, now: float) -> None:
+        assert self.supervisor is not None
+        self._supervise(self.supervisor.on_steer_status(status, now), now)
+
+    def supervisor_tick(self, now: float) -> None:
+        if self.standing is not None:
+            self.vehicle.gate.on_mode(self.standing.mode(now), now)
+            return
+        sup = self.supervisor
+        assert sup is not None
+        out = sup.tick(now)
+        self._supervise(out, now)
+        if not out.mode_changed:
+            self.vehicle.gate.on_mode(out.mode, now)  # the 50 Hz refresh of the grant
+        if sup.mode is Mode.MANUAL and not self.nav.done and self.operator.wants_engage(now):
+            self._supervise(sup.request(Mode.AUTO, now, "lockstep operator"), now)
+
+    def _nav_events(self, events, now: float) -> None:
+        for event in events if isinstance(events, list) else [events]:
+            self.decisions.append(navigator_decision(now, event))
+            self.operator.on_nav_event(self, event, now)
 
     # sources
     def gnss_epoch(self, t_s: float) -> None:
@@ -619,15 +779,32 @@ class _Run:
         v.advance(t_s)
         x, y, heading, speed = v.pose()
         e, n = self.rig.antenna(x, y, heading)
-        self._gnss = (self.rig.gnss.measure(t_s, e, n, heading, abs(speed)), t_s)
+        self._gnss = (self.rig.gnss.measure(t_s, e, n, heading, abs(speed), self._gnss_quality), t_s)
 
     def gnss_deliver(self, now: float) -> None:
+        """The gnss service's gnss/fix and gnss/heading (NMEA bypassed, see the module docstring)."""
         if self._gnss is None:
             return
-        fix, _epoch = self._gnss
+        meas, _epoch = self._gnss
         self._gnss = None
-        self._heading = (fix.heading_deg, now)
-        self._on_fix(fix, now)
+        fix = GnssFix(stamp=now, lat_deg=0.0, lon_deg=0.0, alt_m=0.0, quality=meas.quality, sats=12,
+                      east_m=meas.east_m, north_m=meas.north_m, speed_mps=meas.speed_mps)
+        heading = GnssHeading(stamp=now, heading_deg=meas.heading_deg, quality=meas.quality)
+        sup = self.supervisor
+        if sup is not None:
+            self._supervise(sup.on_fix(fix, now), now)
+            self._supervise(sup.on_heading(heading, now), now)
+        self.node.on_heading(heading, now)
+        out = self.node.on_fix(fix, now)
+        if out.steer_request is not None:
+            self.vehicle.on_request(out.steer_request, now)
+        if out.events:
+            self._nav_events(out.events, now)
+        if sup is not None:
+            self._supervise(sup.on_nav_state(out.state, now), now)
+            if out.steer_request is not None:
+                self._supervise(sup.on_steer_request(now), now)
+        self._record_truth(now, meas)
 
     def compass_sample(self, now: float) -> None:
         v = self.vehicle
@@ -635,27 +812,11 @@ class _Run:
         x, y, heading, _ = v.pose()
         roll, pitch = self.rig.attitude(x, y, heading)
         reading = self.rig.compass.read(heading, pitch, roll)
-        self._attitude = (reading, now)
+        attitude = CompassAttitude(stamp=now, heading_deg=reading[0], pitch_deg=reading[1], roll_deg=reading[2])
+        self.node.on_attitude(attitude, now)
+        if self.supervisor is not None:
+            self._supervise(self.supervisor.on_attitude(attitude, now), now)
         v.on_compass(reading[0], now)
-
-    # services/navigator/main.py on_fix
-    def _on_fix(self, fix: GnssMeasurement, now: float) -> None:
-        att_fresh = self._attitude is not None and now - self._attitude[1] <= ATTITUDE_MAX_AGE_S
-        if self._heading is not None and now - self._heading[1] <= HEADING_MAX_AGE_S:
-            heading = self._heading[0]
-        elif att_fresh:
-            heading = self._attitude[0][0]  # type: ignore[index]
-        else:
-            self.nav.not_ready(now, "no fresh heading")
-            return
-        pitch, roll = (self._attitude[0][1], self._attitude[0][2]) if att_fresh else (0.0, 0.0)  # type: ignore[index]
-        east, north = control_point_from_antenna(fix.east_m, fix.north_m, heading, roll, pitch, self.rig.cfg.antenna)
-        out = self.nav.update(NavFix(east_m=east, north_m=north, heading_deg=heading, speed_mps=fix.speed_mps,
-                                     quality=fix.quality, age_s=0.0, measured_east_m=fix.east_m,
-                                     measured_north_m=fix.north_m), now)
-        if out.steer_request is not None:
-            self.vehicle.on_request(out.steer_request, now)
-        self._record_truth(now, fix)
 
     def _record_truth(self, now: float, fix: GnssMeasurement) -> None:
         v = self.vehicle
@@ -706,11 +867,13 @@ class _Run:
         gnss_period = 1.0 / gp.rate_hz
         compass_period = 1.0 / cfg.compass.rate_hz
         steer_period = 1.0 / cfg.steering.rate_hz
-        names = ["compass", "steering", "bridge", "controller"]
-        phases = dict(zip(names, _phases(s.seed, [compass_period, steer_period, steer_period, 0.05])))
+        names = ["compass", "steering", "bridge", "controller", "supervisor"]
+        phases = dict(zip(names, _phases(s.seed, [compass_period, steer_period, steer_period, 0.05,
+                                                  1.0 / SUPERVISOR_TICK_HZ])))
         sched.every(gnss_period, 0.0, 10, self.gnss_epoch)
         sched.every(gnss_period, gp.latency_s, 20, self.gnss_deliver)
         sched.every(compass_period, phases["compass"], 30, self.compass_sample)
+        sched.every(1.0 / SUPERVISOR_TICK_HZ, phases["supervisor"], 35, self.supervisor_tick)
         self.vehicle.schedule(sched, phases)
         drive_s = self.path.length_m / max(s.speed_mps, 0.05)
         end_s = s.max_time_s if s.max_time_s > 0.0 else 2.0 * drive_s + 60.0
@@ -723,7 +886,8 @@ class _Run:
             duty = self.vehicle.state.pneumatics.pump_run_s / max(sim_s, 1e-9)
         return RunResult(settings=s, completed=self.nav.done, sim_time_s=sim_s, wall_time_s=wall, cpu_time_s=cpu,
                          rows=self._rows(), turns=self._turn_results(), path_length_m=self.path.length_m,
-                         trace=self.trace, valve_switches=switches, pump_duty=duty)
+                         trace=self.trace, valve_switches=switches, pump_duty=duty,
+                         decisions=tuple(self.decisions))
 
     def _rows(self) -> tuple[RowResult, ...]:
         truth, measured = self.nav.truth_stats, self.nav.row_stats
@@ -759,16 +923,18 @@ def default_config(kind: VehicleKind) -> VehicleConfig:
 
 
 def run_lockstep(plan: FieldPlan, settings: LockstepSettings, cfg: VehicleConfig | None = None,
-                 ecu_params: EcuParams | None = None, tracked_params: tracked.TrackedParams | None = None) -> RunResult:
+                 ecu_params: EcuParams | None = None, tracked_params: tracked.TrackedParams | None = None,
+                 operator: Operator | None = None) -> RunResult:
     """Drive ``plan`` once; see the module docstring for what runs. ``cfg``: the
     vehicle config every service would load (default: the defaults); ``ecu_params``
-    / ``tracked_params``: plant and firmware variants (calibration studies)."""
+    / ``tracked_params``: plant and firmware variants (calibration studies);
+    ``operator``: who engages, and the scenario's faults (default :class:`Operator`)."""
     cfg = cfg if cfg is not None else default_config(settings.kind)
     if cfg.kind is not settings.kind:
         cfg = replace_section(cfg, kind=settings.kind)
     if plan.params.vehicle_kind is not settings.kind:
         raise ValueError(f"plan is for a {plan.params.vehicle_kind.value} vehicle, settings for {settings.kind.value}")
-    return _Run(plan, settings, cfg, ecu_params, tracked_params).run()
+    return _Run(plan, settings, cfg, ecu_params, tracked_params, operator).run()
 
 
 # -- calibration experiments --------------------------------------------------------------------
@@ -847,6 +1013,8 @@ def tracked_heading_step(step_deg: float = 10.0, speed_kmh: float = 2.0, seed: i
     sched.every(0.1, latency_s, 20, request)
     if host_pid:
         sched.every(0.05, phases["compass"], 30, compass)
+        grant = StandingGrant(cfg.supervisor.grant_ttl_s)  # a step test steers whatever the rules say
+        sched.every(1.0 / SUPERVISOR_TICK_HZ, 0.0, 35, lambda now: vehicle.gate.on_mode(grant.mode(now), now))
         vehicle.schedule(sched, phases)
     else:
         sched.every(vehicle.loop_period_s, phases["controller"], 60, vehicle.controller_tick)

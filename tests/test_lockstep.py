@@ -108,10 +108,11 @@ def test_wheeled_field_closed_loop_every_controller(name):
     mission completes and, once the line is acquired after the turn (10 m), the
     true error is inside 0.3 m. Stanley only has to complete: with its published
     gain (k = 2.5 1/s) behind the ECU's ramp it weaves +-0.5 m after the U-turn at
-    this speed (the benchmark reports it)."""
+    this speed (the benchmark reports it), which the supervisor trips at its 0.3 m
+    safe distance: the controllers are compared here under a standing grant."""
     result = run_lockstep(field_plan(passes=2, length_m=30.0),
                           LockstepSettings(kind=WHEELED, controller=name, speed_kmh=8.0, seed=1, start_behind_m=5.0,
-                                           turn_corridor_m=1.5, settle_m=10.0))
+                                           turn_corridor_m=1.5, settle_m=10.0, supervisor=False))
     assert result.completed
     assert [r.row for r in result.rows] == [0, 1]
     assert all(t.completed for t in result.turns)
@@ -129,9 +130,12 @@ def test_rowpilot_tracked_holds_the_line_without_the_limit_cycle():
 
 
 def test_wheeled_acquisition_from_one_metre_without_overshoot():
+    # 1 m off the line is outside the supervisor's engage preconditions (safe
+    # distance 0.3 m): the acquisition itself is studied under a standing grant.
     result = run_lockstep(field_plan(passes=1, length_m=50.0),
                           LockstepSettings(kind=WHEELED, controller="rowpilot", speed_kmh=8.0, seed=1,
-                                           start_left_m=1.0, start_behind_m=5.0, settle_m=25.0, trace=True))
+                                           start_left_m=1.0, start_behind_m=5.0, settle_m=25.0, trace=True,
+                                           supervisor=False))
     assert result.completed
     on_row = [x for x, on in zip(result.trace.true_xte_m, result.trace.on_row) if on]
     assert on_row[0] > 0.8  # it starts a metre left
@@ -170,3 +174,23 @@ def test_bench_summary_fields():
     assert doc["runs"] == 2 and doc["vehicle"] == "tracked" and doc["turns_ok"]
     assert [r["row"] for r in doc["rows"]] == [0, 1]
     assert doc["max_abs_xte_m"] == pytest.approx(result.measured_max_abs_xte_m(), abs=1e-4)
+
+
+def test_the_real_supervisor_refuses_to_engage_outside_the_safe_distance():
+    """The lockstep runs the supervisor's core: 1 m off the line, engage is refused
+    (XTE beyond the safe distance) and the vehicle never leaves manual."""
+    result = run_lockstep(field_plan(passes=1, length_m=20.0),
+                          LockstepSettings(kind=WHEELED, controller="rowpilot", speed_kmh=8.0, seed=1,
+                                           start_left_m=1.0, start_behind_m=5.0, max_time_s=6.0))
+    assert not [d for d in result.decisions if d.source == "supervisor" and d.what == "auto"]
+
+
+def test_lockstep_decisions_engage_and_trip_at_mission_end():
+    """Engagement, segment switches and the final trip come from the real cores."""
+    result = run_lockstep(orchard_plan(rows=2, row_length_m=10.0), LockstepSettings(controller="rowpilot", seed=1))
+    seq = [(d.source, d.what, d.code or d.row) for d in result.decisions]
+    assert seq[0] == ("navigator", "mission_loaded", 0)
+    assert ("supervisor", "auto", "engaged") in seq
+    assert seq[-1] == ("supervisor", "manual", "NAV_NOT_READY")
+    nav = [(w, r) for s_, w, r in seq if s_ == "navigator"]
+    assert nav[-2:] == [("row_finished", 1), ("mission_complete", 1)]

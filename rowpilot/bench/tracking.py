@@ -65,7 +65,10 @@ def _settings(job: Job) -> LockstepSettings:
     return LockstepSettings(kind=job.vehicle, controller=job.controller, speed_kmh=job.speed_kmh, seed=job.seed,
                             start_left_m=job.start_left_m, start_behind_m=5.0 if wheeled else 1.0,
                             settle_m=WHEELED_SETTLE_M if wheeled else 0.0,
-                            turn_corridor_m=WHEELED_CORRIDOR_M if wheeled else TRACKED_CORRIDOR_M, trace=job.trace)
+                            turn_corridor_m=WHEELED_CORRIDOR_M if wheeled else TRACKED_CORRIDOR_M, trace=job.trace,
+                            # The supervisor's core grants auto as on the vehicle; an acquisition
+                            # from outside its safe distance runs under a standing grant.
+                            supervisor=job.start_left_m == 0.0)
 
 
 def run_job(job: Job) -> RunResult:
@@ -124,6 +127,8 @@ def summarise(group: list[RunResult]) -> dict:
         "speed_kmh": first.speed_kmh,
         "runs": len(group),
         "completed": sum(res.completed for res in group),
+        # Trips of the supervisor's core (a controller that leaves the safe distance is stopped).
+        "trips": sum(len(res.trips) for res in group),
         "max_abs_xte_m": _r(measured.max_abs_m),
         "mean_abs_xte_m": _r(mean_abs / n_meas if n_meas else math.nan),
         "mean_xte_m": _r(measured.mean_m),
