@@ -21,12 +21,14 @@ from dataclasses import dataclass, field
 from rowpilot.protocol import steering_serial as rs
 from rowpilot.protocol.messages import ValveDirection
 from rowpilot.protocol.angles import wrap_heading_deg
+from rowpilot.services.runtime.config import SteeringConfig
 from rowpilot.services.steering.heading_pid import HeadingPid, HeadingPidParams
 
 
 @dataclass(frozen=True)
 class TrackedControllerParams:
-    pid: HeadingPidParams = field(default_factory=HeadingPidParams)
+    # The firmware's gains: the vehicle config's defaults unless given.
+    pid: HeadingPidParams = field(default_factory=lambda: HeadingPidParams.from_config(SteeringConfig()))
     loop_period_s: float = 0.05  # the compass rate (20 Hz), spec
     status_period_s: float = 0.02  # 50 Hz status
     comms_timeout_s: float = rs.COMMS_TIMEOUT_S

@@ -37,10 +37,17 @@ from rowpilot.services.navigator.paths import (
     polyline_path,
 )
 from rowpilot.services.navigator.plans import PlanParams, Side, plan_field
-from rowpilot.services.runtime.config import NavigatorConfig
+from rowpilot.services.runtime.config import NavigatorConfig, default_vehicle_config
 
 TRACKED, WHEELED = VehicleKind.TRACKED, VehicleKind.WHEELED
 NORTH = ab_line((0.0, -50.0), (0.0, 500.0))  # a northbound AB line along x = 0
+
+
+def nav_params(kind: VehicleKind = TRACKED, float_grace_s: float = 0.0, **changes) -> NavigatorParams:
+    """The navigator's parameters from the default vehicle config; RTK float refused
+    at once unless ``float_grace_s`` says otherwise."""
+    base = NavigatorParams.from_config(default_vehicle_config("t1", kind))
+    return dataclasses.replace(base, float_grace_s=float_grace_s, **changes)
 
 
 def _input(path, x, y, heading, v, kind, yaw_rate=0.0, age=0.0, index=0) -> TrackingInput:
@@ -432,7 +439,7 @@ def test_converges_to_the_line_from_one_metre(name, kind, speed):
 def _drive_mission(name, kind, plan, speed):
     """Closed loop through the Navigator over a whole plan on the ideal plants."""
     ctl = make_controller(name, kind)
-    nav = Navigator(NavigatorParams(), ctl, kind)
+    nav = Navigator(nav_params(kind), ctl, kind)
     events = [nav.load(plan.path, "test", 0.0)]
     first = plan.path.segments[0]
     x, y = first.start
@@ -490,7 +497,7 @@ def test_wheeled_mission_closed_loop_rowpilot():
 
 
 def _navigator(controller="rowpilot", kind=TRACKED, path=None) -> Navigator:
-    nav = Navigator(NavigatorParams.from_config(NavigatorConfig()), make_controller(controller, kind), kind)
+    nav = Navigator(nav_params(kind), make_controller(controller, kind), kind)
     nav.load(path or NORTH, "m1", 0.0)
     return nav
 
@@ -500,7 +507,7 @@ def _fix(x=0.0, y=0.0, heading=0.0, quality=4, age=0.05, speed=0.56, **extra) ->
 
 
 def test_no_mission_no_request():
-    nav = Navigator(NavigatorParams(), make_controller("rowpilot", TRACKED), TRACKED)
+    nav = Navigator(nav_params(TRACKED), make_controller("rowpilot", TRACKED), TRACKED)
     out = nav.update(_fix(), 1.0)
     assert out.steer_request is None and not out.state.ready and out.state.reason == "no mission loaded"
 
@@ -619,7 +626,7 @@ def test_navigator_tracks_through_rtk_float_within_the_grace_only():
     from rowpilot.services.navigator.core import NavFix, Navigator, NavigatorParams
     from rowpilot.services.navigator.paths import ab_line
 
-    nav = Navigator(NavigatorParams(float_grace_s=2.0), make_controller("stanley", VehicleKind.TRACKED),
+    nav = Navigator(nav_params(TRACKED, float_grace_s=2.0), make_controller("stanley", VehicleKind.TRACKED),
                     VehicleKind.TRACKED)
     nav.load(ab_line((0.0, 0.0), (0.0, 100.0)), "m", 0.0)
 
@@ -643,7 +650,7 @@ def test_navigator_float_grace_ends_at_exactly_the_grace():
     from rowpilot.services.navigator.core import NavFix, Navigator, NavigatorParams
     from rowpilot.services.navigator.paths import ab_line
 
-    nav = Navigator(NavigatorParams(float_grace_s=2.0), make_controller("stanley", VehicleKind.TRACKED),
+    nav = Navigator(nav_params(TRACKED, float_grace_s=2.0), make_controller("stanley", VehicleKind.TRACKED),
                     VehicleKind.TRACKED)
     nav.load(ab_line((0.0, 0.0), (0.0, 100.0)), "m", 0.0)
 

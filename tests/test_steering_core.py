@@ -7,6 +7,7 @@ ECU ramps at the commanded angular speed) and ../shared/spec/orchard-navigation.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import random
 from collections import deque
@@ -18,7 +19,7 @@ from hypothesis import strategies as st
 
 from rowpilot.protocol.messages import Mode, SteerRequest, ValveDirection, VehicleKind
 from rowpilot.protocol.steering_can import RATE_MAX_RADPS, RATE_MIN_RADPS, rate_code_to_radps
-from rowpilot.services.runtime.config import VehicleConfig, vehicle_config_from_dict
+from rowpilot.services.runtime.config import VehicleConfig, default_vehicle_config, vehicle_config_from_dict
 from rowpilot.services.runtime.errors import ConfigError
 from rowpilot.services.steering.core import (
     ActuatorMonitor,
@@ -54,6 +55,23 @@ from rowpilot.services.steering.heading_pid import (
 
 L_M, B_M = 2.8, 1.6  # the sprayer chassis of the default config: wheelbase, kingpin track
 T0 = 1_700_000_000.0  # a UNIX time for stamps
+DEFAULTS = default_vehicle_config("t1", VehicleKind.WHEELED)  # parameters come from the config only
+
+
+def wheeled_params(**changes: object) -> WheeledSteeringParams:
+    return dataclasses.replace(wheeled_params_from_config(DEFAULTS), **changes)
+
+
+def tracked_params(**changes: object) -> TrackedSteeringParams:
+    return dataclasses.replace(tracked_params_from_config(DEFAULTS), **changes)
+
+
+def pid_params(**changes: object) -> HeadingPidParams:
+    return dataclasses.replace(HeadingPidParams.from_config(DEFAULTS.steering), **changes)
+
+
+def monitor_params(**changes: object) -> ActuatorMonitorParams:
+    return dataclasses.replace(monitor_params_from_config(DEFAULTS.steering), **changes)
 
 
 def request(angle_deg: float, rate_radps: float = 0.3, stamp: float = T0) -> SteerRequest:
@@ -70,7 +88,7 @@ def test_left_turn_right_wheel_is_outer() -> None:
     #   tan(d_r) = 2.8 / 16.680 = 0.16787 -> d_r = 9.529 deg (outer wheel, smaller)
     #   (left wheel: 2.8 / 15.080 -> 10.519 deg; cot 9.529 - cot 10.519 = 5.957 - 5.386
     #    = 0.571 = B / L, the spec's Ackermann condition)
-    sp = wheeled_setpoint(WheeledSteeringParams(), 10.0, 0.3)
+    sp = wheeled_setpoint(wheeled_params(), 10.0, 0.3)
     assert sp.right_wheel_deg == pytest.approx(9.529, abs=0.001)
     assert sp.ecu_target_deg == pytest.approx(9.529, abs=0.001)  # identity calibration
     assert sp.bicycle_deg == pytest.approx(10.0)
@@ -80,7 +98,7 @@ def test_left_turn_right_wheel_is_outer() -> None:
 def test_right_turn_right_wheel_is_inner() -> None:
     # Bicycle 10 deg right: R = -15.880 m; the right wheel is 15.880 - 0.8 = 15.080 m
     # from the centre: tan(d_r) = -2.8 / 15.080 -> d_r = -10.519 deg (inner, larger).
-    sp = wheeled_setpoint(WheeledSteeringParams(), -10.0, 0.3)
+    sp = wheeled_setpoint(wheeled_params(), -10.0, 0.3)
     assert sp.right_wheel_deg == pytest.approx(-10.519, abs=0.001)
     assert not sp.clamped
 
@@ -89,21 +107,21 @@ def test_clamp_to_wheel_limit_in_a_right_turn() -> None:
     # Bicycle 40 deg right: R = -3.337 m, right wheel tan = -2.8 / 2.537 -> -47.82 deg,
     # beyond the +-40 deg the ECU accepts: clamped to -40; the bicycle angle that gives
     # -40 on the right wheel is -34.09 deg.
-    sp = wheeled_setpoint(WheeledSteeringParams(), -40.0, 0.3)
+    sp = wheeled_setpoint(wheeled_params(), -40.0, 0.3)
     assert sp.right_wheel_deg == -40.0
     assert sp.ecu_target_deg == -40.0
     assert sp.bicycle_deg == pytest.approx(-34.091, abs=0.001)
     assert sp.clamped
     # Bicycle 40 deg LEFT: outer wheel 34.09 deg, inside the limit.
-    left = wheeled_setpoint(WheeledSteeringParams(), 40.0, 0.3)
+    left = wheeled_setpoint(wheeled_params(), 40.0, 0.3)
     assert left.right_wheel_deg == pytest.approx(34.091, abs=0.001) and not left.clamped
 
 
 def test_clamp_beyond_ackermann_domain_and_configured_max() -> None:
     # 170 deg is a valid SignedAngle but no steering geometry: clamped, no exception.
-    assert wheeled_setpoint(WheeledSteeringParams(), 170.0, 0.3).right_wheel_deg == 40.0
-    assert wheeled_setpoint(WheeledSteeringParams(), -170.0, 0.3).right_wheel_deg == -40.0
-    tight = WheeledSteeringParams(max_wheel_angle_deg=30.0)
+    assert wheeled_setpoint(wheeled_params(), 170.0, 0.3).right_wheel_deg == 40.0
+    assert wheeled_setpoint(wheeled_params(), -170.0, 0.3).right_wheel_deg == -40.0
+    tight = wheeled_params(max_wheel_angle_deg=30.0)
     sp = wheeled_setpoint(tight, 60.0, 0.3)  # right wheel would be 49.2 deg
     assert sp.right_wheel_deg == 30.0 and sp.clamped
 
@@ -112,7 +130,7 @@ def test_calibration_moves_target_into_sensor_frame_and_can_range() -> None:
     # The sensor reads true + 1.5 deg (a mounting error, as in sim.wheeled):
     # true = sensor - 1.5, so zero_offset = -1.5, gain = 1; the ECU must be sent
     # true + 1.5. True 9.529 -> ECU 11.029.
-    params = WheeledSteeringParams(calibration=WasCalibration(zero_offset_deg=-1.5, gain=1.0))
+    params = wheeled_params(calibration=WasCalibration(zero_offset_deg=-1.5, gain=1.0))
     sp = wheeled_setpoint(params, 10.0, 0.3)
     assert sp.ecu_target_deg == pytest.approx(9.529 + 1.5, abs=0.001)
     # True -40 -> ECU -38.5 (fine); true +40 would be ECU 41.5, beyond the CAN frame's
@@ -122,7 +140,7 @@ def test_calibration_moves_target_into_sensor_frame_and_can_range() -> None:
     assert sp.right_wheel_deg == pytest.approx(38.5)
     assert sp.clamped
     # Gain 1.02: sensor = (true - offset) / gain.
-    params = WheeledSteeringParams(calibration=WasCalibration(zero_offset_deg=0.5, gain=1.02))
+    params = wheeled_params(calibration=WasCalibration(zero_offset_deg=0.5, gain=1.02))
     sp = wheeled_setpoint(params, -10.0, 0.3)
     assert sp.ecu_target_deg == pytest.approx((-10.519 - 0.5) / 1.02, abs=0.001)
 
@@ -133,13 +151,13 @@ def test_calibration_moves_target_into_sensor_frame_and_can_range() -> None:
 )
 def test_rate_code_boundaries(rate_radps: float, code: int) -> None:
     # w(n) = 0.157 + (n - 1) * 0.419 / 254: code 128 is 0.157 + 127 * 0.00165 = 0.3665.
-    sp = wheeled_setpoint(WheeledSteeringParams(), 0.0, rate_radps)
+    sp = wheeled_setpoint(wheeled_params(), 0.0, rate_radps)
     assert sp.rate_code == code
     assert sp.rate_radps == rate_code_to_radps(code)
 
 
 def test_status_back_to_true_and_bicycle_angle() -> None:
-    steering = WheeledSteering(WheeledSteeringParams(calibration=WasCalibration(-1.5, 1.0)))
+    steering = WheeledSteering(wheeled_params(calibration=WasCalibration(-1.5, 1.0)))
     # ECU reads 11.029 -> true 9.529 -> bicycle 10 deg left.
     assert steering.true_wheel_angle(11.029) == pytest.approx(9.529)
     assert steering.bicycle_angle(11.029) == pytest.approx(10.0, abs=0.002)
@@ -154,7 +172,7 @@ def test_status_back_to_true_and_bicycle_angle() -> None:
 def test_setpoint_round_trip_through_an_ecu_closing_on_its_sensor(bicycle: float, offset: float, gain: float) -> None:
     # An ideal ECU drives its sensor reading to the target; the wheel's true angle is
     # then gain * target + offset, which must be the Ackermann right-wheel angle.
-    steering = WheeledSteering(WheeledSteeringParams(calibration=WasCalibration(offset, gain)))
+    steering = WheeledSteering(wheeled_params(calibration=WasCalibration(offset, gain)))
     sp = steering.setpoint(request(bicycle), T0)
     if not sp.clamped:
         assert steering.true_wheel_angle(sp.ecu_target_deg) == pytest.approx(sp.right_wheel_deg, abs=1e-9)
@@ -163,7 +181,7 @@ def test_setpoint_round_trip_through_an_ecu_closing_on_its_sensor(bicycle: float
 
 
 def test_wheeled_command_mode_sequence_and_stale_hold() -> None:
-    steering = WheeledSteering(WheeledSteeringParams(calibration=WasCalibration(-1.5, 1.0), request_timeout_s=0.5))
+    steering = WheeledSteering(wheeled_params(calibration=WasCalibration(-1.5, 1.0), request_timeout_s=0.5))
     first = steering.command(T0)
     # Before any request: straight ahead (true 0 = ECU 1.5) in manual.
     assert first.mode is Mode.MANUAL and first.kind is VehicleKind.WHEELED
@@ -287,7 +305,7 @@ def test_heading_error_wraps_and_signs() -> None:
 
 
 def test_valve_side_follows_the_target() -> None:
-    pid = HeadingPid(HeadingPidParams(kp_pct_per_deg=6.0))
+    pid = HeadingPid(pid_params(kp_pct_per_deg=6.0))
     # Target 350, heading 0: target to the left -> pull the LEFT clutch (left track stops).
     left = pid.update(350.0, 0.0, 0.05)
     assert left.direction is ValveDirection.LEFT and left.flow_pct == pytest.approx(60.0)  # kp 6 * 10 deg
@@ -297,7 +315,7 @@ def test_valve_side_follows_the_target() -> None:
 
 
 def test_deadband_hysteresis_and_minimum_flow() -> None:
-    pid = HeadingPid(HeadingPidParams(deadband_deg=0.5, hysteresis_deg=0.3, min_flow_pct=15.0, kd_pct_s_per_deg=0.0))
+    pid = HeadingPid(pid_params(deadband_deg=0.5, hysteresis_deg=0.3, min_flow_pct=15.0, kd_pct_s_per_deg=0.0))
     # Inside the band, and inside band + hysteresis when coming from off: valves off.
     assert pid.update(0.0, 0.4, 0.05) == ValveOutput.off()
     assert pid.update(0.0, 0.7, 0.05) == ValveOutput.off()
@@ -309,7 +327,7 @@ def test_deadband_hysteresis_and_minimum_flow() -> None:
 
 
 def test_derivative_on_measurement_wraps_and_does_not_kick() -> None:
-    params = HeadingPidParams(kp_pct_per_deg=0.0, kd_pct_s_per_deg=1.0, derivative_filter_s=0.0, min_flow_pct=0.0)
+    params = pid_params(kp_pct_per_deg=0.0, kd_pct_s_per_deg=1.0, derivative_filter_s=0.0, min_flow_pct=0.0)
     pid = HeadingPid(params)
     assert pid.update(11.0, 359.0, 0.05) == ValveOutput.off()  # first sample: no rate yet
     # 359 -> 1 in 50 ms is +2 deg clockwise = 40 deg/s turning right; the derivative
@@ -322,7 +340,7 @@ def test_derivative_on_measurement_wraps_and_does_not_kick() -> None:
 
 
 def test_anti_windup_holds_integrator_in_saturation() -> None:
-    params = HeadingPidParams(kp_pct_per_deg=6.0, ki_pct_per_deg_s=5.0, integral_limit_pct=50.0,
+    params = pid_params(kp_pct_per_deg=6.0, ki_pct_per_deg_s=5.0, integral_limit_pct=50.0,
                               kd_pct_s_per_deg=0.0, min_flow_pct=15.0)
     pid = HeadingPid(params)
     for _ in range(200):  # 10 s at 90 deg error (target left): kp * e = 540 % saturates
@@ -342,11 +360,11 @@ def test_anti_windup_holds_integrator_in_saturation() -> None:
 
 def test_pid_validates() -> None:
     with pytest.raises(ValueError):
-        HeadingPidParams(kp_pct_per_deg=-1.0)
+        pid_params(kp_pct_per_deg=-1.0)
     with pytest.raises(ValueError):
-        HeadingPidParams(min_flow_pct=50.0, limit_pct=40.0)
+        pid_params(min_flow_pct=50.0, limit_pct=40.0)
     with pytest.raises(ValueError):
-        HeadingPid(HeadingPidParams()).update(0.0, 0.0, 0.0)
+        HeadingPid(pid_params()).update(0.0, 0.0, 0.0)
 
 
 def simulate_heading_step(pid: HeadingPid, start_deg: float, target_deg: float, seconds: float = 4.0) -> list[float]:
@@ -372,7 +390,7 @@ def test_closed_loop_step(start: float, target: float) -> None:
     # The paper's test: +-10 deg steps (overshoot 15.3 %, peak 0.54 s on the real
     # machine). On this plant the default gains give a well-damped response; both
     # directions and across north must behave the same.
-    trace = simulate_heading_step(HeadingPid(HeadingPidParams()), start, target)
+    trace = simulate_heading_step(HeadingPid(pid_params()), start, target)
     step = wrap_deg(target - start)
     progress = [wrap_deg(h - start) / step for h in trace]  # 0 -> 1
     assert max(progress) < 1.2  # bounded overshoot
@@ -383,8 +401,8 @@ def test_closed_loop_step(start: float, target: float) -> None:
 
 
 def test_closed_loop_step_is_mirror_symmetric() -> None:
-    right = simulate_heading_step(HeadingPid(HeadingPidParams()), 0.0, 10.0)
-    left = simulate_heading_step(HeadingPid(HeadingPidParams()), 0.0, 350.0)
+    right = simulate_heading_step(HeadingPid(pid_params()), 0.0, 10.0)
+    left = simulate_heading_step(HeadingPid(pid_params()), 0.0, 350.0)
     assert all(math.isclose(wrap_deg(r), -wrap_deg(lft), abs_tol=1e-9) for r, lft in zip(right, left, strict=True))
 
 
@@ -392,7 +410,7 @@ def test_closed_loop_step_is_mirror_symmetric() -> None:
 
 
 def test_tracked_target_heading_and_valves() -> None:
-    steering = TrackedSteering(TrackedSteeringParams())
+    steering = TrackedSteering(tracked_params())
     assert steering.command(T0).mode is Mode.MANUAL
     steering.on_heading(5.0, T0)
     # angle_deg +10 is a heading change to the LEFT (positive left): target 5 - 10 = 355.
@@ -411,7 +429,7 @@ def test_tracked_target_heading_and_valves() -> None:
 
 
 def test_tracked_request_before_heading_waits_for_compass() -> None:
-    steering = TrackedSteering(TrackedSteeringParams())
+    steering = TrackedSteering(tracked_params())
     assert steering.on_request(request(-20.0), T0) is None
     assert steering.command(T0 + 0.01).mode is Mode.MANUAL
     out = steering.on_heading(100.0, T0 + 0.02)
@@ -420,7 +438,7 @@ def test_tracked_request_before_heading_waits_for_compass() -> None:
 
 
 def test_tracked_stale_inputs_release_both_clutches() -> None:
-    params = TrackedSteeringParams(request_timeout_s=0.5, heading_timeout_s=0.25)
+    params = tracked_params(request_timeout_s=0.5, heading_timeout_s=0.25)
     steering = TrackedSteering(params)
     steering.on_heading(0.0, T0)
     steering.on_request(request(30.0), T0)
@@ -476,7 +494,7 @@ def run_monitor(
     params: ActuatorMonitorParams | None = None,
 ) -> dict[SteeringFault, float]:
     """50 Hz loop; returns the first time each fault was reported."""
-    monitor = ActuatorMonitor(params or ActuatorMonitorParams())
+    monitor = ActuatorMonitor(params or monitor_params())
     rate_degps = math.degrees(rate_radps)
     first: dict[SteeringFault, float] = {}
     for k in range(int(seconds * 50)):
@@ -528,7 +546,7 @@ def test_no_false_alarm_when_the_command_reverses_at_full_rate() -> None:
 
     assert run_monitor(command, RATE_MAX_RADPS, 4.0, EcuPlant(0.0, delay_s=0.15)) == {}
     # Without the reversal allowance the same manoeuvre would look like a runaway:
-    strict = ActuatorMonitorParams(reversal_s=0.0)
+    strict = monitor_params(reversal_s=0.0)
     assert SteeringFault.RUNAWAY in run_monitor(command, RATE_MAX_RADPS, 4.0, EcuPlant(0.0, delay_s=0.15), strict)
 
 
@@ -581,7 +599,7 @@ def test_slow_drift_away_is_a_runaway() -> None:
 
 
 def test_faults_latch_while_auto_and_clear_in_manual() -> None:
-    monitor = ActuatorMonitor(ActuatorMonitorParams())
+    monitor = ActuatorMonitor(monitor_params())
     t = T0
     for _ in range(60):  # 1.2 s stuck at 0 with the command at 20
         t += 0.02
@@ -597,7 +615,7 @@ def test_faults_latch_while_auto_and_clear_in_manual() -> None:
 
 
 def test_monitor_ignores_out_of_order_samples() -> None:
-    monitor = ActuatorMonitor(ActuatorMonitorParams())
+    monitor = ActuatorMonitor(monitor_params())
     monitor.update(0.0, RATE_MIN_RADPS, 0.0, True, T0 + 1.0)
     assert monitor.update(20.0, RATE_MIN_RADPS, 0.0, True, T0 + 0.5) == frozenset()
 
@@ -619,8 +637,11 @@ def test_params_from_config() -> None:
     assert monitor_params_from_config(cfg.steering).error_deg == 3.0
     # The defaults build valid parameter objects.
     default = VehicleConfig(id="d", kind=VehicleKind.TRACKED)
-    assert tracked_params_from_config(default).pid == HeadingPidParams()
-    assert monitor_params_from_config(default.steering) == ActuatorMonitorParams()
+    assert tracked_params_from_config(default).pid == HeadingPidParams.from_config(default.steering)
+    assert tracked_params_from_config(default).pid.kp_pct_per_deg == default.steering.heading_kp
+    assert monitor_params_from_config(default.steering).stuck_window_s == default.steering.monitor_stuck_window_s
+    assert (wheeled_params_from_config(default).wheelbase_m, wheeled_params_from_config(default).kingpin_track_m) \
+        == (L_M, B_M)
 
 
 @pytest.mark.parametrize(

@@ -30,7 +30,7 @@ from rowpilot.protocol.messages import (
     SteerStatus,
     VehicleKind,
 )
-from rowpilot.services.runtime.config import load_vehicle_config, vehicle_config_from_dict
+from rowpilot.services.runtime.config import default_vehicle_config, load_vehicle_config, vehicle_config_from_dict
 from rowpilot.services.runtime.errors import ConfigError
 from rowpilot.services.supervisor.core import (
     DEFAULT_REQUIRED_SERVICES,
@@ -50,7 +50,7 @@ FLOAT = GgaFixQuality.RTK_FLOAT
 
 
 def make_params(kind: VehicleKind = VehicleKind.WHEELED, **changes: object) -> SupervisorParams:
-    base = SupervisorParams(kind=kind, required_services=DEFAULT_REQUIRED_SERVICES[kind])
+    base = SupervisorParams.from_config(default_vehicle_config("t1", kind))
     return replace(base, **changes)
 
 

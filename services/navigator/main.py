@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
 
 async def main(ctx: ServiceContext, mission: Mission, controller) -> None:
     cfg = ctx.config
-    nav = Navigator(NavigatorParams.from_config(cfg.navigator, cfg.supervisor.rtk_float_grace_s), controller, cfg.kind)
+    nav = Navigator(NavigatorParams.from_config(cfg), controller, cfg.kind)
     node = NavigatorNode(nav, mission.path, mission.mission_id, cfg.antenna)
     keys = ctx.keys
     fixes = ctx.bus.subscribe(keys.key(Signal.GNSS_FIX), maxsize=INPUT_INBOX, overflow=Overflow.DROP_OLDEST)

@@ -358,11 +358,15 @@ def build_tracked_command(
 
 @dataclass(frozen=True)
 class WheeledSteeringParams:
-    wheelbase_m: float = 2.8
-    kingpin_track_m: float = 1.6
-    max_wheel_angle_deg: float = ANGLE_MAX_DEG  # true right-wheel limit; the CAN range is +-40 too
-    calibration: WasCalibration = WasCalibration()
-    request_timeout_s: float = 0.5
+    """Built by :func:`wheeled_params_from_config` ([wheeled] geometry, [steering] WAS
+    calibration and request timeout: defaults and ranges declared once, in
+    services/runtime/config.py)."""
+
+    wheelbase_m: float
+    kingpin_track_m: float
+    max_wheel_angle_deg: float  # true right-wheel limit; the CAN range is +-40 too
+    calibration: WasCalibration
+    request_timeout_s: float
 
     def __post_init__(self) -> None:
         if not 0.0 < self.max_wheel_angle_deg <= ANGLE_MAX_DEG:
@@ -453,10 +457,13 @@ class WheeledSteering:
 
 @dataclass(frozen=True)
 class TrackedSteeringParams:
-    pid: HeadingPidParams = HeadingPidParams()
-    request_timeout_s: float = 0.5
-    heading_timeout_s: float = 0.25  # 5 periods of the 20 Hz compass
-    nominal_dt_s: float = 0.05  # first PID step after (re)engaging: one compass period
+    """Built by :func:`tracked_params_from_config` ([steering] heading_* and timeouts,
+    the compass period: defaults and ranges declared once, in services/runtime/config.py)."""
+
+    pid: HeadingPidParams
+    request_timeout_s: float
+    heading_timeout_s: float
+    nominal_dt_s: float  # first PID step after (re)engaging: one compass period
 
     def __post_init__(self) -> None:
         if not (self.request_timeout_s > 0.0 and self.heading_timeout_s > 0.0 and self.nominal_dt_s > 0.0):
@@ -578,21 +585,23 @@ class SteeringFault(str, enum.Enum):
 
 @dataclass(frozen=True)
 class ActuatorMonitorParams:
-    """Thresholds of :class:`ActuatorMonitor` (docs/steering.md, "Actuator monitor")."""
+    """Thresholds of :class:`ActuatorMonitor` (docs/steering.md, "Actuator monitor"),
+    built by :func:`monitor_params_from_config` from ``[steering] monitor_*`` (defaults
+    and ranges declared once, in services/runtime/config.py SteeringConfig)."""
 
-    error_deg: float = 2.0  # |command - measured| above this is "off target"
-    stuck_motion_deg: float = 0.5  # less motion than this over stuck_window_s is "not moving"
-    stuck_window_s: float = 1.0  # the slowest ECU rate (0.157 rad/s = 9 deg/s) moves 9 deg in it
-    ramp_margin_s: float = 0.5  # start-up allowance on top of |error| / rate (clutch, motor)
-    runaway_away_deg: float = 3.0  # motion away from the command within runaway_window_s
-    runaway_window_s: float = 0.5
+    error_deg: float  # |command - measured| above this is "off target"
+    stuck_motion_deg: float  # less motion than this over stuck_window_s is "not moving"
+    stuck_window_s: float  # the slowest ECU rate (0.157 rad/s = 9 deg/s) moves 9 deg in 1 s
+    ramp_margin_s: float  # start-up allowance on top of |error| / rate (clutch, motor)
+    runaway_away_deg: float  # motion away from the command within runaway_window_s
+    runaway_window_s: float
     # After the command jumps across the measured angle the ECU needs a moment to
     # reverse (reaction, motor deceleration); motion away from the new command in
     # this time is not counted (33 deg/s for 0.1 s would already be 3.3 deg).
-    reversal_s: float = 0.2
+    reversal_s: float
     # A healthy ECU following a moving command lags it by about its reaction time
     # times the command's speed; that much more error is not "off target".
-    tracking_lag_s: float = 0.3
+    tracking_lag_s: float
 
     def __post_init__(self) -> None:
         for name in ("error_deg", "stuck_motion_deg", "stuck_window_s", "runaway_away_deg", "runaway_window_s"):
@@ -803,17 +812,7 @@ class ActuatorMonitor:
 
 
 def heading_pid_params_from_config(steering: SteeringConfig) -> HeadingPidParams:
-    return HeadingPidParams(
-        kp_pct_per_deg=steering.heading_kp,
-        ki_pct_per_deg_s=steering.heading_ki,
-        kd_pct_s_per_deg=steering.heading_kd,
-        limit_pct=steering.heading_max_flow_pct,
-        integral_limit_pct=steering.heading_integral_limit_pct,
-        deadband_deg=steering.heading_deadband_deg,
-        hysteresis_deg=steering.heading_hysteresis_deg,
-        min_flow_pct=min(steering.heading_min_flow_pct, steering.heading_max_flow_pct),
-        derivative_filter_s=steering.heading_derivative_filter_s,
-    )
+    return HeadingPidParams.from_config(steering)
 
 
 def monitor_params_from_config(steering: SteeringConfig) -> ActuatorMonitorParams:

@@ -58,6 +58,7 @@ from dataclasses import dataclass
 
 from rowpilot.protocol.angles import heading_error_left_deg, wrap_deg, wrap_heading_deg
 from rowpilot.protocol.messages import ValveDirection
+from rowpilot.services.runtime.config import SteeringConfig
 
 __all__ = [
     "HeadingPid",
@@ -88,26 +89,41 @@ class ValveOutput:
 class HeadingPidParams:
     """Gains and shaping of the heading loop (units in the names).
 
-    Defaults fitted in the lockstep simulator (sim/lockstep.py, docs/simulation.md
-    "Calibration"): a ±10° step at 2 km/h overshoots about 15 % and peaks at about
-    0.55 s, the paper's 15.3 % and 0.54 s. The dead band (0.25° + 0.15° hysteresis)
-    and the 30 % flow floor are sized for small corrections (docs/steering.md,
-    "Small corrections"); keep them in agreement with services/runtime/config.py
-    SteeringConfig. The integral is off by default: the plant is
-    type 1 (heading integrates the turn rate), so a steady heading error needs no
-    integrator unless a steady turn disturbance acts.
+    Built by :meth:`from_config` from the vehicle config's ``[steering] heading_*``
+    keys, where the defaults and ranges are declared once (services/runtime/config.py
+    SteeringConfig): gains fitted in the lockstep simulator (sim/lockstep.py,
+    docs/simulation.md "Calibration": a ±10° step at 2 km/h overshoots about 15 % and
+    peaks at about 0.55 s, the paper's 15.3 % and 0.54 s), dead band and flow floor
+    sized for small corrections (docs/steering.md, "Small corrections"). The integral
+    is off by default: the plant is type 1 (heading integrates the turn rate), so a
+    steady heading error needs no integrator unless a steady turn disturbance acts.
     """
 
-    kp_pct_per_deg: float = 10.0
-    ki_pct_per_deg_s: float = 0.0
-    kd_pct_s_per_deg: float = 0.3
-    limit_pct: float = 100.0  # output and flow limit
-    integral_limit_pct: float = 30.0
-    deadband_deg: float = 0.25
-    hysteresis_deg: float = 0.15
-    min_flow_pct: float = 30.0
-    derivative_filter_s: float = 0.05
-    max_dt_s: float = 0.25  # a longer gap between compass samples restarts the derivative
+    kp_pct_per_deg: float
+    ki_pct_per_deg_s: float
+    kd_pct_s_per_deg: float
+    limit_pct: float  # output and flow limit
+    integral_limit_pct: float
+    deadband_deg: float
+    hysteresis_deg: float
+    min_flow_pct: float
+    derivative_filter_s: float
+    max_dt_s: float = 0.25  # a longer gap between compass samples restarts the derivative (not configurable)
+
+    @classmethod
+    def from_config(cls, steering: SteeringConfig) -> HeadingPidParams:
+        """The ``heading_*`` keys of ``[steering]``; the flow floor is capped at the flow limit."""
+        return cls(
+            kp_pct_per_deg=steering.heading_kp,
+            ki_pct_per_deg_s=steering.heading_ki,
+            kd_pct_s_per_deg=steering.heading_kd,
+            limit_pct=steering.heading_max_flow_pct,
+            integral_limit_pct=steering.heading_integral_limit_pct,
+            deadband_deg=steering.heading_deadband_deg,
+            hysteresis_deg=steering.heading_hysteresis_deg,
+            min_flow_pct=min(steering.heading_min_flow_pct, steering.heading_max_flow_pct),
+            derivative_filter_s=steering.heading_derivative_filter_s,
+        )
 
     def __post_init__(self) -> None:
         for name in ("kp_pct_per_deg", "ki_pct_per_deg_s", "kd_pct_s_per_deg", "integral_limit_pct",

@@ -116,7 +116,10 @@ DEFAULT_REQUIRED_SERVICES: Final[Mapping[VehicleKind, tuple[str, ...]]] = Mappin
 
 @dataclass(frozen=True)
 class SupervisorParams:
-    """Every threshold the rules use (from the vehicle config; see :meth:`from_config`).
+    """Every threshold the rules use, built by :meth:`from_config` only: the values,
+    their defaults, ranges and cross-key rules are declared once, in the vehicle
+    config (services/runtime/config.py SupervisorConfig); tests start from
+    ``from_config(default_vehicle_config(...))`` and ``dataclasses.replace``.
 
     Stream periods: gnss/fix, gnss/heading, nav/state and nav/steer_request come at
     the receiver rate, compass/attitude at the compass rate (DESIGN.md key table).
@@ -124,36 +127,25 @@ class SupervisorParams:
 
     kind: VehicleKind
     required_services: tuple[str, ...]
-    torque_threshold_mv: float = 800.0
-    engage_torque_max_mv: float = 200.0
-    status_timeout_s: float = 0.2
-    stale_periods: float = 3.0
-    gnss_period_s: float = 0.1
-    heading_period_s: float = 0.1
-    attitude_period_s: float = 0.05
-    nav_period_s: float = 0.1
-    steer_request_period_s: float = 0.1
-    rtk_float_grace_s: float = 2.0
-    safe_distance_m: float = 0.3
-    headland_safe_distance_m: float = 1.0
-    min_speed_mps: float = 0.1
-    max_speed_mps: float = 4.0
-    low_speed_grace_s: float = 2.0
-    grant_ttl_s: float = 0.2
-    ecu_settle_s: float = 0.3
+    torque_threshold_mv: float
+    engage_torque_max_mv: float
+    status_timeout_s: float
+    stale_periods: float
+    gnss_period_s: float
+    heading_period_s: float
+    attitude_period_s: float
+    nav_period_s: float
+    steer_request_period_s: float
+    rtk_float_grace_s: float
+    safe_distance_m: float
+    headland_safe_distance_m: float
+    min_speed_mps: float
+    max_speed_mps: float
+    low_speed_grace_s: float
+    grant_ttl_s: float
+    ecu_settle_s: float
 
     def __post_init__(self) -> None:
-        # Cross-field rules the per-key config checks cannot express.
-        if not self.min_speed_mps < self.max_speed_mps:
-            raise ConfigError(
-                f"supervisor.min_speed_mps = {self.min_speed_mps} must be below"
-                f" supervisor.max_speed_mps = {self.max_speed_mps}"
-            )
-        if self.engage_torque_max_mv > self.torque_threshold_mv:
-            raise ConfigError(
-                f"supervisor.engage_torque_max_mv = {self.engage_torque_max_mv} must not exceed"
-                f" supervisor.torque_threshold_mv = {self.torque_threshold_mv}"
-            )
         periods = ("gnss_period_s", "heading_period_s", "attitude_period_s", "nav_period_s",
                    "steer_request_period_s")
         for name in periods:
