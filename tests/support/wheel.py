@@ -18,8 +18,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from layers import REPO, package_dirs  # noqa: E402
+if __name__ == "__main__":  # as a script: tests/ on the path, as under pytest
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from support.layers import REPO, package_dirs  # noqa: E402
 
 TOP_FILES = ("pyproject.toml", "README.md")
 _SKIP = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info", "build", "dist")
