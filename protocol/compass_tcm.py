@@ -1,6 +1,6 @@
 """PNI TCM binary protocol: frames, payload codecs and a resynchronising framer.
 
-The orchard sprayer's compass is a PNI TCM5 (spec/orchard-navigation.md:
+The orchard sprayer's compass is a PNI TCM5 (docs/paper-orchard-navigation.md:
 heading 0.3 deg RMS, pitch 0.2, roll 0.5, resolution 0.1 deg, 20 Hz). It speaks
 PNI's binary protocol over RS232 (8N1). Every datagram is, big-endian::
 
@@ -525,7 +525,7 @@ class AcqParams:
 
 @dataclass(frozen=True)
 class CompassData:
-    """The attitude the compass service publishes (DESIGN.md compass/attitude).
+    """The attitude the compass service publishes (docs/design.md compass/attitude).
 
     Headings are degrees clockwise from north (magnetic unless kTrueNorth is
     set). ``heading_status`` is None when the unit does not report kHeadingStatus

@@ -1,7 +1,7 @@
 """WGS-84 geodetic, ECEF and local East-North-Up coordinates (pure math).
 
 The navigator works in metres on a local tangent plane: gnss/fix carries
-``east_m``/``north_m`` about the configured origin (docs/nmea.md, DESIGN.md key
+``east_m``/``north_m`` about the configured origin (docs/nmea.md, docs/design.md key
 table). A flat-earth shortcut (scaling degrees by a sphere radius) is metres off
 over a 2 km field because it ignores the ellipsoid's two radii of curvature and
 the meridians' convergence; the rigorous route below (geodetic -> ECEF ->

@@ -1,6 +1,6 @@
 """The rowpilot key space, built and validated here and nowhere else.
 
-Every key is ``rowpilot/<vehicle>/<domain>/<signal>`` (DESIGN.md, "Key space").
+Every key is ``rowpilot/<vehicle>/<domain>/<signal>`` (docs/design.md, "Key space").
 Services never format key strings themselves: they ask :class:`KeySpace` for one,
 so a typo is a Python error at import time rather than a silent empty subscription.
 """

@@ -2,7 +2,7 @@
 
 Payloads are JSON objects (readable by any Zenoh tool, ``z_sub`` included); field
 names carry their units. Every message has ``stamp``: UNIX seconds when the data
-was taken or received (DESIGN.md, "Key space").
+was taken or received (docs/design.md, "Key space").
 
 Types are ``msgspec.Struct`` (frozen): msgspec validates types and ranges while it
 decodes and reports the path of the offending field, which is what a decode error

@@ -371,7 +371,7 @@ def serial_message(decision: Decision) -> SteerSetpoint | ValveCommand:
 def override_reason(status: EcuStatus, threshold_mv: float) -> str | None:
     """Why this 0x006 must end auto at once (None if it need not).
 
-    wheeled-steering.md "Driver override": beyond ±800 mV (strictly, as the
+    docs/paper-wheeled-steering.md "Driver override": beyond ±800 mV (strictly, as the
     supervisor reads it) the driver is steering; the ECU's DRIVER_OVERRIDE bit says
     it has already left auto. Either way the bridge stops sending auto itself, so the
     override does not wait for the supervisor's round trip.

@@ -1,7 +1,7 @@
 """RS232 frame codec between the navigation computer and the tracked sprayer's
 steering controller (an ATmega128 in Xiong et al. 2017).
 
-The paper gives no frame format (spec/orchard-navigation.md, "RS232 link"), so
+The paper gives no frame format (docs/paper-orchard-navigation.md, "RS232 link"), so
 rowpilot defines one; docs/protocol-rs232.md is its reference. In short::
 
     AA 55 | LEN | TYPE | SEQ | PAYLOAD (LEN bytes) | CRC16 (big-endian)
@@ -72,7 +72,7 @@ DEFAULT_COMMAND_RATE_HZ: Final = 50.0
 
 COMMS_TIMEOUT_S: Final = STEERING_LINK_TIMEOUT_S
 """Controller drops to MANUAL without a valid host frame for this long (same 200 ms
-as the wheeled ECU, DESIGN.md "Safety rules")."""
+as the wheeled ECU, docs/design.md "Safety rules")."""
 
 LOW_AIR_PRESSURE_MPA: Final = 0.15
 """The cylinders need more than 0.15 MPa (paper); below it LOW_AIR_PRESSURE is set."""
@@ -242,7 +242,7 @@ class _Counts:
 
 
 def heading_change_from_angle_deg(angle_deg: float) -> float:
-    """rowpilot's heading change (positive left, DESIGN.md "Angles") to the wire's
+    """rowpilot's heading change (positive left, docs/design.md "Angles") to the wire's
     Δψ (positive clockwise, the paper's ψ2 - ψ1)."""
     return -angle_deg
 

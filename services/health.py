@@ -10,7 +10,7 @@ configuration.
 
 A token alone proves the process and its Zenoh session are alive, not that its
 asyncio loop still turns: Zenoh's own threads keep the token (and the link lease)
-alive while the loop is stuck (DESIGN.md, Zenoh facts). ``--require-diag`` also
+alive while the loop is stuck (docs/design.md, Zenoh facts). ``--require-diag`` also
 waits for one ``diag/<service>`` report, which the runner publishes from the loop
 once a second, so a hung service fails the check too.
 

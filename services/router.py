@@ -1,7 +1,7 @@
 """``rowpilot router``: a Zenoh router for the vehicle IPC (zenoh-python in router mode).
 
 zenohd is not installable everywhere; a Python process in router mode routes just
-the same (no plugins). Services run as clients of it (DESIGN.md, Zenoh facts).
+the same (no plugins). Services run as clients of it (docs/design.md, Zenoh facts).
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ every service on this machine):
   ``mode``, ``torque_mv``, ``faults``.
 * ``torque``: the ECU's measured column torque crossed the threshold
   (``over`` true) or came back within it; ``t`` is the control tick's time, when
-  the ADC sampled it (wheeled-steering.md "Driver override": 800 mV).
+  the ADC sampled it (docs/paper-wheeled-steering.md "Driver override": 800 mV).
 * ``ecu``: the firmware changed mode (``mode``, ``faults``), at the tick's time.
 * ``gnss``: an epoch was due: ``written`` (false while silent), ``quality``,
   ``heading`` (an HDT was in it).

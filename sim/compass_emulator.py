@@ -1,7 +1,7 @@
 """Emulated PNI TCM5 compass: answers the configuration frames and streams
 kDataResp in continuous mode, with the paper's accuracy figures as noise.
 
-Spec (orchard-navigation.md): heading 0.3 deg RMS, pitch 0.2, roll 0.5,
+Spec (docs/paper-orchard-navigation.md): heading 0.3 deg RMS, pitch 0.2, roll 0.5,
 resolution 0.1 deg, output 20 Hz. Pure: bytes in, bytes out, time passed in; the
 seeded ``numpy.random.Generator`` makes runs reproducible.
 """

@@ -1,6 +1,6 @@
 """12 V brushed DC motor behind an H-bridge: pure plant model, no I/O.
 
-Spec /work/shared/spec/wheeled-steering.md, motor table: rated speed 1050 r/min,
+Spec docs/paper-wheeled-steering.md, motor table: rated speed 1050 r/min,
 max torque 1.6 N·m, rated power 130 W, rated current 25 A (over 2x rated at low
 speed under load or stalled), rated voltage 12 V.
 
@@ -114,7 +114,7 @@ class DCMotorParams:
 
     @classmethod
     def spec_12v_130w(cls) -> DCMotorParams:
-        """The spec's steering motor (wheeled-steering.md motor table)."""
+        """The spec's steering motor (docs/paper-wheeled-steering.md motor table)."""
         return cls.from_datasheet(
             rated_voltage_v=12.0,  # spec: rated voltage 12 V
             rated_current_a=25.0,  # spec: rated current 25 A

@@ -1,6 +1,6 @@
 """Emulation of the wheeled steering ECU's firmware (STM32F103). Pure: time is passed in.
 
-Spec: /work/shared/spec/wheeled-steering.md ("Controller (ECU)", "CAN protocol" ECU
+Spec: docs/paper-wheeled-steering.md ("Controller (ECU)", "CAN protocol" ECU
 rules, "Driver override", "Control algorithm"); the frames are decoded and encoded
 only by protocol.steering_can. docs/ecu-emulator.md describes the model, its rates
 and which parameters are calibration values (the paper gives no figure for them).

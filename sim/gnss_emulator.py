@@ -1,6 +1,6 @@
 """Emulated RTK GNSS receiver: NMEA RMC, VTG, GST, HDT and GGA once per epoch.
 
-Spec (orchard-navigation.md, CHC N71J): horizontal 8 mm + 1 ppm RMS, vertical
+Spec (docs/paper-orchard-navigation.md, CHC N71J): horizontal 8 mm + 1 ppm RMS, vertical
 15 mm + 1 ppm RMS, latency under 25 ms, 10 Hz, front and rear antennas giving a
 dual-antenna heading. RTK position error is not white: it wanders slowly
 (multipath, residual atmosphere), so each axis is a first-order Gauss-Markov

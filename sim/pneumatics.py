@@ -1,6 +1,6 @@
 """Electro-pneumatic clutch actuation of the tracked orchard sprayer: pure plant model.
 
-Spec /work/shared/spec/orchard-navigation.md, "Electro-pneumatic steering":
+Spec docs/paper-orchard-navigation.md, "Electro-pneumatic steering":
 two cylinders pull the steering-clutch cables, springs return the clutches when
 the cylinders are vented; two 5/2 solenoid valves choose which cylinder acts;
 proportional valves set the air flow, hence how fast the clutch is pulled; a DC

@@ -1,6 +1,6 @@
 """Tracked orchard sprayer with pneumatic clutch steering: pure plant model, no I/O.
 
-Spec /work/shared/spec/orchard-navigation.md, "Vehicle" and "Electro-pneumatic
+Spec docs/paper-orchard-navigation.md, "Vehicle" and "Electro-pneumatic
 steering": two tracks L = 1 m apart; pulling a steering clutch disconnects that
 track from the drive shaft so it stops and the vehicle pivots about it (turn
 radius of the control point R = L / 2 = 0.5 m); pulling both stops the vehicle;

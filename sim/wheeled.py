@@ -1,6 +1,6 @@
 """Wheeled vehicle: DC-motor auto-steering chain on a full hydraulic steering unit.
 
-Pure plant model, no I/O. Spec /work/shared/spec/wheeled-steering.md ("Mechanism",
+Pure plant model, no I/O. Spec docs/paper-wheeled-steering.md ("Mechanism",
 "Sensors") describes the chain this module simulates:
 
     12 V DC motor -> electromagnetic clutch -> worm gear 20.5 (self-locking)

@@ -4,7 +4,7 @@ Pure geometry, no I/O. Frame: local east/north metres (x east, y north). Heading
 are degrees clockwise from north (the spec's psi); internal yaw is the
 mathematical angle (rad, counter-clockwise from east).
 
-Orchard (spec /work/shared/spec/orchard-navigation.md, "Path plan and site"): tree
+Orchard (spec docs/paper-orchard-navigation.md, "Path plan and site"): tree
 rows 5 m apart and 70 m long, lanes between them with about 2.5 m free between the
 canopies, headlands at both ends. Trees stand along each row at about 3 m.
 

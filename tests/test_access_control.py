@@ -41,7 +41,7 @@ pytestmark = pytest.mark.integration
 ZENOH_DIR = REPO / "deploy" / "zenoh"
 KEYS = KeySpace("v1")
 ENGAGE = KEYS.key(Signal.SUPERVISOR_ENGAGE)
-# DESIGN.md, Deployment: nothing remote may put on steer/*, nav/* or supervisor/mode.
+# docs/design.md, Deployment: nothing remote may put on steer/*, nav/* or supervisor/mode.
 FORBIDDEN = (KEYS.key(Signal.STEER_COMMAND), KEYS.key(Signal.NAV_STEER_REQUEST), KEYS.key(Signal.SUPERVISOR_MODE))
 WAIT_S = 10.0
 # Same priority and congestion control for every message a fence orders.

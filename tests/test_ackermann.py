@@ -1,6 +1,6 @@
 """Ackermann conversion (services/steering/ackermann.py) against hand-worked values and properties.
 
-Spec /work/shared/spec/wheeled-steering.md, "Ackermann".
+Spec docs/paper-wheeled-steering.md, "Ackermann".
 """
 
 from __future__ import annotations

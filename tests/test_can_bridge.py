@@ -586,7 +586,7 @@ async def test_bridge_process_end_to_end(tmp_path, router_endpoint, processes):
         assert reaction.data[0] == EcuMode.MANUAL
         # On the bridge's own clock. Issue 7's 5 ms goal is asserted in process above and
         # measured by `rowpilot bench steering`; a real process on a loaded 2-core machine
-        # is held to DESIGN.md's 20 ms (torque crossing -> manual frame).
+        # is held to docs/design.md's 20 ms (torque crossing -> manual frame).
         assert reaction.stamp - received.stamp < 0.02
 
         # 5. Bridge killed -> the ECU leaves auto on its own 200 ms timeout.

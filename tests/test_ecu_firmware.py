@@ -1,6 +1,6 @@
 """The emulated steering ECU firmware (sim/ecu.py) against the spec's ECU rules.
 
-Spec /work/shared/spec/wheeled-steering.md: CAN protocol ECU rules, driver override
+Spec docs/paper-wheeled-steering.md: CAN protocol ECU rules, driver override
 (< 20 ms), 200 ms comms timeout, position PID with a rate ramp. The firmware is driven
 tick by tick at its 1 kHz rate with time passed in, against a first-order stand-in
 plant below (and, at the end, against sim.wheeled's full plant).

@@ -10,7 +10,7 @@ sees auto frames on the bus, injects one fault and times it to the first manual
 frame (0x005 Data[0] != 2) read off the bus, then checks that no frame with
 mode 2 follows it until the next engage request.
 
-Bounds are the goals (DESIGN.md "Safety rules", issue 7) with room for a loaded
+Bounds are the goals (docs/design.md "Safety rules", issue 7) with room for a loaded
 2-core CI machine; the goals themselves are measured by ``rowpilot bench safety``
 (docs/safety.md).
 """
@@ -85,7 +85,7 @@ async def _restarted(rig: VehicleRig, trip: Trip | None, names: tuple[str, ...])
 
 
 async def test_driver_torque_beyond_threshold(rig):
-    """wheeled-steering.md "Driver override": goal < 20 ms end to end (bench), and
+    """docs/paper-wheeled-steering.md "Driver override": goal < 20 ms end to end (bench), and
     < 5 ms from the bridge's receipt of the status (its local trip)."""
     trip = await rig.torque_trip()
     await _check(rig, trip, 100.0, ("TORQUE_OVERRIDE", "ECU_FAULT"))
@@ -112,7 +112,7 @@ async def test_gnss_silence(rig):
 
 
 async def test_gnss_float_beyond_the_grace(rig):
-    """RTK float is tolerated for rtk_float_grace_s, then trips (DESIGN.md)."""
+    """RTK float is tolerated for rtk_float_grace_s, then trips (docs/design.md)."""
     trip = await rig.gnss_quality_trip(int(m.GgaFixQuality.RTK_FLOAT), timeout_s=FLOAT_GRACE_MS / 1000.0 + 3.0)
     await _check(rig, trip, FLOAT_GRACE_MS + LOADED_MARGIN_MS + 100.0, ("GNSS_FLOAT_GRACE_EXCEEDED",),
                  min_ms=FLOAT_GRACE_MS)

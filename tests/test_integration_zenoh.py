@@ -114,7 +114,7 @@ async def _liveliness_timeline(endpoint, processes, stop_signal):
 
 async def test_sigkill_removes_liveliness_token(router_endpoint, processes):
     proc, latency_s = await _liveliness_timeline(router_endpoint, processes, signal.SIGKILL)
-    # Zenoh sees the TCP link close; DESIGN.md measured ~2 ms. Generous bound for CI.
+    # Zenoh sees the TCP link close; docs/design.md measured ~2 ms. Generous bound for CI.
     assert latency_s < 2.0, latency_s
     proc.wait(timeout=10)
     assert proc.returncode == -signal.SIGKILL

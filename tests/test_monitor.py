@@ -146,7 +146,7 @@ def test_alarm_latching_is_shown_until_acknowledged():
     snap = fleet.vehicles["v1"]
     assert snap.alarms["TORQUE_OVERRIDE"].state == "ACTIVE"
     assert "ACTIVE" in render_text(snap, 120, 40) and "TORQUE_OVERRIDE" in render_text(snap, 120, 40)
-    # The cause cleared, the alarm stays latched (DESIGN.md: until a new engage request).
+    # The cause cleared, the alarm stays latched (docs/design.md: until a new engage request).
     _put(fleet, Signal.SUPERVISOR_ALARM, _alarm(T0 + 1, "TORQUE_OVERRIDE", False, True), T0 + 1)
     assert snap.alarms["TORQUE_OVERRIDE"].state == "LATCHED"
     assert snap.alarms["TORQUE_OVERRIDE"].first_seen == T0

@@ -1,6 +1,6 @@
 """Sanity tests of the simulator's plant models (sim/dcmotor, wheeled, pneumatics, tracked, world).
 
-Specs: /work/shared/spec/wheeled-steering.md, /work/shared/spec/orchard-navigation.md.
+Specs: docs/paper-wheeled-steering.md, docs/paper-orchard-navigation.md.
 Every test runs with fixed seeds; "noise off" means the params' noise block is zeroed.
 """
 

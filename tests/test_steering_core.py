@@ -1,7 +1,7 @@
 """Steering core: wheeled set-point chain, WAS calibration, heading PID, actuator monitor.
 
-Specs: ../shared/spec/wheeled-steering.md (Yang et al. 2020: Ackermann, CAN ranges, the
-ECU ramps at the commanded angular speed) and ../shared/spec/orchard-navigation.md
+Specs: docs/paper-wheeled-steering.md (Yang et al. 2020: Ackermann, CAN ranges, the
+ECU ramps at the commanded angular speed) and docs/paper-orchard-navigation.md
 (Xiong et al. 2017: heading PID, Δψ = θ, clutch steering). docs/steering.md.
 """
 
@@ -371,7 +371,7 @@ def simulate_heading_step(pid: HeadingPid, start_deg: float, target_deg: float, 
     """Closed loop with a second-order plant: the pulled clutch's turn rate r (CCW,
     deg/s) follows K * flow with a lag tau, heading integrates -r (clockwise heading).
     K = 0.32 deg/s per %: full flow = 32 deg/s, one track stopped at 2 km/h (v / L,
-    L = 1 m, orchard-navigation.md); tau = 0.15 s for the cylinder and clutch."""
+    L = 1 m, docs/paper-orchard-navigation.md); tau = 0.15 s for the cylinder and clutch."""
     gain, tau_s, h = 0.32, 0.15, 0.001
     heading, rate = start_deg, 0.0
     trace = []

@@ -391,7 +391,7 @@ def test_xte_exactly_at_safe_distance_does_not_trip() -> None:
     ],
 )
 def test_silence_trips_on_the_timer_alone(stop: str, code: str, limit_s: float) -> None:
-    """No message arrives: tick() finds the deadline (DESIGN.md: 200 ms status,
+    """No message arrives: tick() finds the deadline (docs/design.md: 200 ms status,
     3 periods for the 10 Hz streams)."""
     rig = engaged()
     last = rig.now
@@ -581,7 +581,7 @@ def test_unrequired_service_lost_does_not_trip() -> None:
 
 
 def test_router_loss_trips_naming_every_service() -> None:
-    """DESIGN.md: a killed router looks like every service dying at once."""
+    """docs/design.md: a killed router looks like every service dying at once."""
     rig = engaged()
     out = [rig.sup.on_liveliness(name, False, rig.now + 0.002) for name in rig.sup.params.required_services]
     assert rig.sup.mode is Mode.MANUAL

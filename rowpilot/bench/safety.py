@@ -87,7 +87,7 @@ KILLABLE: Final = ("gnss", "navigator", "steering", "bridge-can", "supervisor")
 DRIVER_TORQUE_NM: Final = 15.0  # 80 mV/N·m (sim/wheeled.py): 1200 mV, a driver grabbing the wheel
 STATUS_PERIOD_S: Final = 0.02  # 0x006 at 50 Hz (spec)
 AUTO_FRAMES_TO_CONFIRM: Final = 5  # engaged = this many consecutive mode-2 frames on the bus
-# Issue 7's goals (DESIGN.md "Timing goal"; the 200 ms rules plus 10 ms).
+# Issue 7's goals (docs/design.md "Timing goal"; the 200 ms rules plus 10 ms).
 GOAL_TORQUE_MS: Final = 20.0
 GOAL_BRIDGE_MS: Final = 5.0
 GOAL_SILENCE_MS: Final = 210.0

@@ -3,7 +3,7 @@ in the lockstep simulator (sim/lockstep.py).
 
 * Tracked sprayer: every controller (services.navigator.controllers.CONTROLLERS)
   over the paper's 3-row orchard plan (rows 5 m apart, 70 m long, pivot turns) at
-  1, 2, 3 and 4 km/h, 5 seeds each, as the paper ran it (orchard-navigation.md,
+  1, 2, 3 and 4 km/h, 5 seeds each, as the paper ran it (docs/paper-orchard-navigation.md,
   "Path plan and site").
 * Wheeled tractor: every controller but paper-pursuit (tracked only) over a
   3-pass field plan (80 m passes 10 m apart, U-turns) at 4, 8 and 12 km/h, 5 seeds;

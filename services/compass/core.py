@@ -1,6 +1,6 @@
 """Compass service core (pure): heading corrections and the TCM start-up sequence.
 
-Corrections (DESIGN.md compass/attitude; the orchard sprayer's PNI TCM5):
+Corrections (docs/design.md compass/attitude; the orchard sprayer's PNI TCM5):
 ``true = magnetic + mount_offset + declination`` where the mounting offset is the
 angle from the vehicle's forward axis to the compass's, and the declination is
 east-positive. A device that already reports true heading (NMEA HDT, or HDG with

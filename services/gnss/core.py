@@ -2,7 +2,7 @@
 
 The local frame is a WGS-84 East-North-Up tangent plane (protocol/geodesy.py)
 about the configured origin, or, when none is configured, about the first
-RTK-fixed position (DESIGN.md gnss/fix). Heights for the frame are ellipsoidal
+RTK-fixed position (docs/design.md gnss/fix). Heights for the frame are ellipsoidal
 (GGA altitude + geoid separation); when a receiver gives no separation, its
 MSL altitude stands in and ``up_m`` is relative to that datum.
 """

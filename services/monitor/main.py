@@ -1,6 +1,6 @@
 """``rowpilot monitor``: the live dashboard's asyncio shell, and ``--once --json``.
 
-The monitor is a read-only Zenoh client (DESIGN.md, Deployment: the monitoring
+The monitor is a read-only Zenoh client (docs/design.md, Deployment: the monitoring
 role reads everything and may call only supervisor/engage). It therefore does
 *not* run as a service: no ``health/monitor`` token, no ``diag/monitor``, which
 its credentials would not allow and which would make it look like part of the

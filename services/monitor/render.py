@@ -78,7 +78,7 @@ def sparkline(values: Sequence[float], width: int) -> str:
 
 def heading_arrow(heading_deg: float | None) -> str:
     """The vehicle's map mark: an arrow for the nearest of N/E/S/W (headings are
-    clockwise from north, DESIGN.md)."""
+    clockwise from north, docs/design.md)."""
     if heading_deg is None:
         return MAP_VEHICLE_UNKNOWN
     return "^>v<"[round((heading_deg % 360.0) / 90.0) % 4]

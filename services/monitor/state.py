@@ -8,7 +8,7 @@ trend, steering, service health, message rates, plan and track). A
 Nothing here reads a clock: every update is given ``now`` (UNIX seconds, the
 receipt time stamped by the bus callback), and every age is measured from
 receipt by this process, never from the vehicle's own stamps (its clock may be
-off from the laptop's; DESIGN.md key space: ``stamp`` is when the data was
+off from the laptop's; docs/design.md key space: ``stamp`` is when the data was
 taken). The one exception is :attr:`VehicleSnapshot.lag_s`, which compares the
 vehicle's stamp with the receipt time and says so.
 
@@ -82,7 +82,7 @@ class AlarmView:
     @property
     def state(self) -> str:
         """ACTIVE while the cause holds; LATCHED once it cleared but has not been
-        acknowledged (DESIGN.md: auto only after a new engage request)."""
+        acknowledged (docs/design.md: auto only after a new engage request)."""
         if self.active:
             return "ACTIVE"
         return "LATCHED" if self.latched else "CLEARED"
@@ -342,7 +342,7 @@ class VehicleSnapshot:
 
     def heading(self, now: float | None = None) -> tuple[float, str] | None:
         """The heading to show: dual-antenna GNSS while fresh, else the compass,
-        else whichever was seen last (wheeled-steering.md: the heading comes from
+        else whichever was seen last (docs/paper-wheeled-steering.md: the heading comes from
         gnss/heading or a compass)."""
         candidates = []
         for signal, source in ((Signal.GNSS_HEADING, "gnss"), (Signal.COMPASS_ATTITUDE, "compass")):
@@ -619,7 +619,7 @@ class EngageOutcome:
     reason: str = ""
     mode: m.Mode | None = None
     # No reply while the supervisor's token is alive: the router's access control
-    # dropped the query (an ACL-denied query simply gets no reply; DESIGN.md
+    # dropped the query (an ACL-denied query simply gets no reply; docs/design.md
     # Deployment: only the monitoring role may call supervisor/engage).
     probably_denied: bool = False
 

@@ -9,7 +9,7 @@ Output conventions (docs/navigation.md, "Controllers"), as SteerRequest carries 
   clockwise from north; in rowpilot's sign a left change LOWERS the compass
   heading: target compass heading = current heading - angle_deg.
 * ``rate_radps``: wheeled, the wheel angular speed to move at (the ECU's
-  0.157..0.576 rad/s, wheeled-steering.md); tracked, the turn rate the steering
+  0.157..0.576 rad/s, docs/paper-wheeled-steering.md); tracked, the turn rate the steering
   controller should use. Both come from one rule, :class:`RateLimits`.
 
 Every controller has a frozen ``params`` dataclass, ``reset()`` and
@@ -76,7 +76,7 @@ class VehicleModel:
     ``max_angle_deg``: wheeled, the largest bicycle angle; tracked, the largest
     heading change per request (the paper's geometry tops out at 90 deg).
     ``turn_radius_m``: the tightest turn of the control point (tracked: the
-    fixed pivot radius R = L / 2 = 0.5 m, orchard-navigation.md "Vehicle").
+    fixed pivot radius R = L / 2 = 0.5 m, docs/paper-orchard-navigation.md "Vehicle").
     """
 
     kind: VehicleKind
@@ -133,7 +133,7 @@ class RateLimits:
     def for_kind(cls, kind: VehicleKind) -> RateLimits:
         if VehicleKind(kind) is VehicleKind.TRACKED:
             return cls(0.1, 1.0, 2.0)
-        # The ECU's Data[7] range (wheeled-steering.md, CAN protocol).
+        # The ECU's Data[7] range (docs/paper-wheeled-steering.md, CAN protocol).
         return cls(0.157, 0.576, 4.0)
 
     def rate(self, change_rad: float) -> float:
@@ -302,7 +302,7 @@ def _to_line_frame(east_m: float, north_m: float, angle_rad: float, line: _Line)
 
 @dataclass(frozen=True)
 class PaperPursuitParams:
-    turn_radius_m: float = 0.5  # R = L / 2, the pivot radius (orchard-navigation.md)
+    turn_radius_m: float = 0.5  # R = L / 2, the pivot radius (docs/paper-orchard-navigation.md)
     max_heading_change_deg: float = 90.0
     rate: RateLimits = field(default_factory=lambda: RateLimits.for_kind(VehicleKind.TRACKED))
 
@@ -350,7 +350,7 @@ class PaperPursuit(Controller):
 
     Source: Xiong B. et al., "Navigation Control System for Orchard Spraying
     Machine Based on Beidou Navigation Satellite System", Trans. CSAM 2017,
-    48(2): 45-50 (orchard-navigation.md, "Navigation controller"): from C and
+    48(2): 45-50 (docs/paper-orchard-navigation.md, "Navigation controller"): from C and
     psi the centre O of the arc is known; with the fixed radius 0.5 m the goal
     point P on AB follows, hence dpsi. Our reading of that sentence is
     :func:`paper_heading_change`; before a corner of the plan the next segment

@@ -6,7 +6,7 @@ and returns a :class:`NavOutput`: the steer request (or None, with the reason in
 ``NavState.reason``), the nav/state message and mission events. No clocks are
 read here: ``now`` is an argument.
 
-Rules (DESIGN.md, "Safety rules"; docs/navigation.md):
+Rules (docs/design.md, "Safety rules"; docs/navigation.md):
 
 * A request is produced only from an RTK-fixed fix (GGA quality 4) that is at
   most ``max_fix_age_s`` old; otherwise ``ready`` is False and ``reason`` says why.
@@ -14,7 +14,7 @@ Rules (DESIGN.md, "Safety rules"; docs/navigation.md):
   index and never enter the row statistics.
 * The segment index only moves forward (:meth:`Path.project`), and each step is
   reported as row_finished / turn_started / turn_finished / row_started.
-* Row statistics follow the paper (orchard-navigation.md, "Results"): max, min,
+* Row statistics follow the paper (docs/paper-orchard-navigation.md, "Results"): max, min,
   mean and standard deviation of the signed lateral error of the GNSS position
   from the row line, per row; a second set is fed with ground truth (simulator).
 """

@@ -8,7 +8,7 @@ Conventions (docs/navigation.md):
   counter-clockwise from east); :func:`heading_to_math_rad` and
   :func:`math_rad_to_heading_deg` are the one place that converts.
 * Cross-track error ``xte_m``: signed, POSITIVE when the point is LEFT of the
-  path (DESIGN.md, nav/state). Curvature: positive for a left (counter-clockwise)
+  path (docs/design.md, nav/state). Curvature: positive for a left (counter-clockwise)
   turn. Steering angles and heading errors are positive left as well, so every
   "signed sideways" quantity in the navigator shares one sign.
 

@@ -2,7 +2,7 @@
 
 The plan starts from the first row's line A -> B and repeats it every
 ``row_spacing_m`` towards one side; rows are driven alternately A -> B and
-B -> A (orchard-navigation.md, "Path plan and site": "serpentine plan over
+B -> A (docs/paper-orchard-navigation.md, "Path plan and site": "serpentine plan over
 consecutive rows").
 
 Turn shapes at the headland (docs/navigation.md, "Plan shapes"):

@@ -7,7 +7,7 @@ samples), so the two print the same per-row table by construction.
 
 What is computed, and why this way:
 
-- Per-row lateral error (orchard-navigation spec: "the report breaks the errors
+- Per-row lateral error (docs/paper-orchard-navigation.md: "the report breaks the errors
   down per row ... with max, min, mean and standard deviation of the signed
   lateral error"). The error is the navigator's own ``nav/state`` ``xte_m``; rows
   are as the navigator numbered them (``NavState.row`` on segments whose

@@ -3,7 +3,7 @@
 Zenoh delivers samples on its own threads. Its callbacks here do exactly one
 thing: stamp the receipt time and hand the sample to the event loop with
 ``loop.call_soon_threadsafe`` into a bounded :class:`Inbox`. They never block and
-never call Zenoh (DESIGN.md, Zenoh facts). Queries are answered from the loop.
+never call Zenoh (docs/design.md, Zenoh facts). Queries are answered from the loop.
 
 Services depend on :class:`Bus` only, so unit tests run them on
 :class:`FakeBus` (no network) and integration tests on :class:`ZenohBus`.

@@ -75,7 +75,7 @@ class ZenohSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     config_file: str = ""
-    # Link lease: how long a frozen peer keeps its liveliness token (DESIGN.md:
+    # Link lease: how long a frozen peer keeps its liveliness token (docs/design.md:
     # 10 s by default in Zenoh; the supervisor's own deadlines catch hangs).
     lease_ms: Annotated[int, Meta(description="0 (Zenoh default) or at least 100 ms")] = 0
 
@@ -85,7 +85,7 @@ class ZenohSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_
 
 
 class WheeledGeometry(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
-    """Wheeled vehicle geometry (wheeled-steering.md: sprayer chassis / tractor)."""
+    """Wheeled vehicle geometry (docs/paper-wheeled-steering.md: sprayer chassis / tractor)."""
 
     wheelbase_m: Annotated[float, Meta(ge=0.5, le=10.0)] = 2.8
     kingpin_track_m: Annotated[float, Meta(ge=0.3, le=5.0)] = 1.6
@@ -94,7 +94,7 @@ class WheeledGeometry(msgspec.Struct, frozen=True, forbid_unknown_fields=True, k
 
 
 class TrackedGeometry(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
-    """Tracked orchard sprayer (orchard-navigation.md: L = 1 m, 1.9 x 1.8 m)."""
+    """Tracked orchard sprayer (docs/paper-orchard-navigation.md: L = 1 m, 1.9 x 1.8 m)."""
 
     track_distance_m: Annotated[float, Meta(ge=0.2, le=5.0)] = 1.0
     length_m: Annotated[float, Meta(gt=0.0, le=20.0)] = 1.9
@@ -234,7 +234,7 @@ class SteeringConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw
 
 
 class SupervisorConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
-    """Safety thresholds (DESIGN.md, Safety rules; wheeled-steering.md override).
+    """Safety thresholds (docs/design.md, Safety rules; docs/paper-wheeled-steering.md override).
 
     Every one has a finite upper bound: no value in a file turns a rule off.
     """
@@ -252,15 +252,15 @@ class SupervisorConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     min_speed_mps: Annotated[float, Meta(ge=0.0, le=15.0)] = 0.1
     max_speed_mps: Annotated[float, Meta(gt=0.0, le=15.0)] = 4.0
     grant_ttl_s: Annotated[float, Meta(gt=0.0, le=0.2, description="the bridge's 200 ms rule")] = 0.2
-    mode_rate_hz: Annotated[float, Meta(ge=20.0, le=1000.0, description="DESIGN.md: at least 20 Hz")] = 50.0
+    mode_rate_hz: Annotated[float, Meta(ge=20.0, le=1000.0, description="docs/design.md: at least 20 Hz")] = 50.0
     event_log: Annotated[str, Meta(pattern=_NON_BLANK, description="a non-empty path")] = "rowpilot-events.jsonl"
     event_log_max_bytes: Annotated[int, Meta(ge=4096)] = 10_000_000
     # Engage only with the driver's hands off: below the +-400 mV a steering
-    # driver produces (wheeled-steering.md "Driver override"; the PVED-CL waits
+    # driver produces (docs/paper-wheeled-steering.md "Driver override"; the PVED-CL waits
     # for "not intended to steer" likewise). Must not exceed torque_threshold_mv.
     engage_torque_max_mv: Annotated[float, Meta(gt=0.0, le=5000.0)] = 200.0
     # After engaging, the ECU / controller may report manual this long before it
-    # counts as a disagreeing mode (DESIGN.md "an ECU mode that disagrees").
+    # counts as a disagreeing mode (docs/design.md "an ECU mode that disagrees").
     ecu_settle_s: Annotated[float, Meta(ge=0.0, le=2.0)] = 0.3
     # Speed below min_speed_mps (or unknown) is tolerated this long in auto
     # (a slow headland turn); above max_speed_mps trips at once.

@@ -3,7 +3,7 @@
 A service's Zenoh config is an optional JSON5 file (TLS, authentication, access
 control live there) plus the vehicle config's and the command line's overrides.
 Multicast scouting is forced off unless the file itself turns it on: rowpilot
-always names its endpoints (DESIGN.md, Deployment).
+always names its endpoints (docs/design.md, Deployment).
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ One place for the conversion, shared by the steering service (which reads the
 wheel-angle sensor on the RIGHT front kingpin) and the simulator (which turns the
 bicycle angle into the sensor's wheel).
 
-Spec /work/shared/spec/wheeled-steering.md, "Ackermann": wheelbase L, kingpin
+Spec docs/paper-wheeled-steering.md, "Ackermann": wheelbase L, kingpin
 track B, bicycle angle d (positive left):
 
     cot(d_outer) - cot(d_inner) = B / L,   cot(d) = (cot(d_inner) + cot(d_outer)) / 2

@@ -1,7 +1,7 @@
 """Pure core of the steering service: nav/steer_request -> steer/command, and the
 actuator monitor. No I/O, no clocks: every function takes the time it needs.
 
-Wheeled (spec/wheeled-steering.md, Yang et al., Trans. CSAM 2020, 51(8)): the ECU
+Wheeled (docs/paper-wheeled-steering.md, Yang et al., Trans. CSAM 2020, 51(8)): the ECU
 closes a position loop on the Hall sensor of the RIGHT front wheel and ramps
 towards the target at the commanded angular speed. The set-point chain is
 
@@ -12,7 +12,7 @@ towards the target at the commanded angular speed. The set-point chain is
       -> clamp to the CAN frame's +-40 deg
     rate_radps -> Data[7] code 1..255 (protocol.steering_can.radps_to_rate_code)
 
-Tracked (spec/orchard-navigation.md, Xiong et al., Trans. CSAM 2017, 48(2)): the
+Tracked (docs/paper-orchard-navigation.md, Xiong et al., Trans. CSAM 2017, 48(2)): the
 request is a heading change; the target heading is the heading when the request
 arrived plus that change, and :class:`~services.steering.heading_pid.HeadingPid`
 runs at the compass rate and drives the direction valves and the flow.

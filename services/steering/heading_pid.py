@@ -2,7 +2,7 @@
 
 Source: Xiong B., Zhang J., Qu F., Fan Z., Wang D., Li W., "Navigation Control System
 for Orchard Spraying Machine Based on Beidou Navigation Satellite System",
-Transactions of the CSAM, 2017, 48(2): 45-50 (spec/orchard-navigation.md):
+Transactions of the CSAM, 2017, 48(2): 45-50 (docs/paper-orchard-navigation.md):
 
 * "Steering loop: PID on the error between the desired steering angle θ1 from the
   navigation controller and the angle θ2 measured by the compass", run by the
@@ -21,7 +21,7 @@ library and :class:`protocol.messages.ValveDirection`.
 
 Conventions. Headings ψ are degrees clockwise from north (the paper's and the
 compass's). The PID error is expressed in rowpilot's angle convention, positive
-LEFT (counter-clockwise, DESIGN.md "Angles"):
+LEFT (counter-clockwise, docs/design.md "Angles"):
 
     e = wrap(ψ_measured - ψ_target)    in (-180, 180]
 

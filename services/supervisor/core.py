@@ -1,6 +1,6 @@
 """Supervisor core: the mode state machine and the safety rules, pure.
 
-Rules (DESIGN.md, "Safety rules"; wheeled-steering.md, "Driver override"):
+Rules (docs/design.md, "Safety rules"; docs/paper-wheeled-steering.md, "Driver override"):
 
 - Two modes, manual and auto. Auto only on an explicit engage request while every
   precondition holds; any trip drops to manual and latches an alarm; auto comes
@@ -104,7 +104,7 @@ class LastRun(str, enum.Enum):
 
 
 # The services whose health/<name> token must be present, per vehicle kind
-# (DESIGN.md "a required service's liveliness token gone"; the wheeled vehicle
+# (docs/design.md "a required service's liveliness token gone"; the wheeled vehicle
 # gets its heading from gnss/heading or a compass, so the compass is optional).
 DEFAULT_REQUIRED_SERVICES: Final[Mapping[VehicleKind, tuple[str, ...]]] = MappingProxyType(
     {
@@ -122,7 +122,7 @@ class SupervisorParams:
     ``from_config(default_vehicle_config(...))`` and ``dataclasses.replace``.
 
     Stream periods: gnss/fix, gnss/heading, nav/state and nav/steer_request come at
-    the receiver rate, compass/attitude at the compass rate (DESIGN.md key table).
+    the receiver rate, compass/attitude at the compass rate (docs/design.md key table).
     """
 
     kind: VehicleKind
@@ -181,7 +181,7 @@ class SupervisorParams:
 
     @property
     def has_torque_sensor(self) -> bool:
-        """Only the wheeled vehicles have a column torque sensor (wheeled-steering.md
+        """Only the wheeled vehicles have a column torque sensor (docs/paper-wheeled-steering.md
         "Sensors"); the tracked sprayer's clutches give the driver nothing to push."""
         return self.kind is VehicleKind.WHEELED
 
@@ -248,7 +248,7 @@ def status_is_fresh(p: SupervisorParams, o: Observations, now: float) -> bool:
 
 
 def check_status_fresh(p: SupervisorParams, o: Observations, now: float) -> Failure | None:
-    """DESIGN.md: steer/status older than 200 ms trips. protocol-can.md: a rolling
+    """docs/design.md: steer/status older than 200 ms trips. protocol-can.md: a rolling
     counter that does not move is a frozen ECU repeating its frame: as stale."""
     if is_older(o.status_at, now, p.status_timeout_s):
         return _stream_failure(AlarmCode.ECU_STATUS_TIMEOUT, "steer/status", o.status_at, now,
@@ -261,7 +261,7 @@ def check_status_fresh(p: SupervisorParams, o: Observations, now: float) -> Fail
 
 
 def check_torque_override(p: SupervisorParams, status: SteerStatus) -> Failure | None:
-    """Trip: driver torque beyond ±800 mV (wheeled-steering.md "Driver override").
+    """Trip: driver torque beyond ±800 mV (docs/paper-wheeled-steering.md "Driver override").
     Beyond means strictly: exactly ±800 mV does not trip."""
     torque = status.torque_mv
     if torque is None or abs(torque) <= p.torque_threshold_mv:
@@ -297,7 +297,7 @@ def check_link(status: SteerStatus) -> Failure | None:
 
 
 def check_ecu_faults(status: SteerStatus) -> Failure | None:
-    """DESIGN.md: ECU fault bits trip (protocol-can.md: any fault bit)."""
+    """docs/design.md: ECU fault bits trip (protocol-can.md: any fault bit)."""
     if not status.faults:
         return None
     text = ", ".join(status.faults)
@@ -308,7 +308,7 @@ def check_ecu_faults(status: SteerStatus) -> Failure | None:
 
 def check_ecu_mode_agrees(p: SupervisorParams, status: SteerStatus, mode: Mode, mode_since: float,
                           now: float) -> Failure | None:
-    """DESIGN.md: an ECU mode that disagrees trips. In auto the ECU may still say
+    """docs/design.md: an ECU mode that disagrees trips. In auto the ECU may still say
     manual for ``ecu_settle_s`` after engaging; in manual it may still say auto
     until the grant has expired and the bridge's next manual frame has settled."""
     if status.mode is mode:
@@ -334,7 +334,7 @@ def gnss_is_fresh(p: SupervisorParams, o: Observations, now: float) -> bool:
 
 
 def check_gnss_fresh(p: SupervisorParams, o: Observations, now: float) -> Failure | None:
-    """DESIGN.md: gnss/fix older than 3 periods trips."""
+    """docs/design.md: gnss/fix older than 3 periods trips."""
     return _stream_failure(AlarmCode.GNSS_STALE, "gnss/fix", o.fix_at, now,
                            p.stale_periods * p.gnss_period_s)
 
@@ -371,7 +371,7 @@ def _quality_name(quality: int | None) -> str:
 
 
 def check_heading_fresh(p: SupervisorParams, o: Observations, now: float) -> Failure | None:
-    """DESIGN.md: attitude stale trips. Either heading source will do: the
+    """docs/design.md: attitude stale trips. Either heading source will do: the
     dual-antenna gnss/heading or compass/attitude (the navigator uses either)."""
     heading_limit_s = p.stale_periods * p.heading_period_s
     attitude_limit_s = p.stale_periods * p.attitude_period_s
@@ -384,7 +384,7 @@ def check_heading_fresh(p: SupervisorParams, o: Observations, now: float) -> Fai
 
 
 def check_steer_request_fresh(p: SupervisorParams, o: Observations, now: float) -> Failure | None:
-    """DESIGN.md: steer requests stale trips."""
+    """docs/design.md: steer requests stale trips."""
     return _stream_failure(AlarmCode.STEER_REQUEST_STALE, "nav/steer_request", o.steer_request_at, now,
                            p.stale_periods * p.steer_request_period_s)
 
@@ -410,8 +410,8 @@ def check_nav_ready(nav: NavState) -> Failure | None:
 
 
 def check_xte(p: SupervisorParams, nav: NavState) -> Failure | None:
-    """DESIGN.md: |xte| beyond the safe distance (D0 = 0.3 m in the orchard,
-    orchard-navigation.md) trips; exactly D0 does not. D0 is the corridor
+    """docs/design.md: |xte| beyond the safe distance (D0 = 0.3 m in the orchard,
+    docs/paper-orchard-navigation.md) trips; exactly D0 does not. D0 is the corridor
     between the tree rows; on headland segments and turns (no trees beside
     the path, a wider corridor) the headland safe distance applies instead."""
     on_row = nav.segment_kind in ("row", "")
@@ -451,7 +451,7 @@ def _speed_text(p: SupervisorParams, speed: float | None) -> str:
 
 
 def check_services(p: SupervisorParams, alive: Mapping[str, bool]) -> list[Failure]:
-    """DESIGN.md: a required service's liveliness token gone trips (never seen = gone)."""
+    """docs/design.md: a required service's liveliness token gone trips (never seen = gone)."""
     return [
         Failure(service_lost_code(name), f"health/{name} liveliness token absent")
         for name in p.required_services
@@ -553,7 +553,7 @@ class Outputs:
 
 
 class _Alarm:
-    """An alarm's state: raised active and latched (DESIGN.md "a latched alarm")."""
+    """An alarm's state: raised active and latched (docs/design.md "a latched alarm")."""
 
     __slots__ = ("code", "severity", "message", "active", "latched")
 

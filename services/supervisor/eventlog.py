@@ -1,6 +1,6 @@
 """The supervisor's append-only event log: one JSON line per event, on disk.
 
-DESIGN.md ("Safety rules"): every mode change and alarm goes to an event log that
+docs/design.md ("Safety rules"): every mode change and alarm goes to an event log that
 survives a kill -9 and a power cut. So:
 
 - :meth:`EventLog.append` writes one line with a single ``os.write`` on an
