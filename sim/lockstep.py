@@ -16,32 +16,40 @@ What runs (the same code the services run; only the transport is left out):
   ``age_s`` = 0 whose position is 15 ms old, as on the vehicle.
 * **Compass** at 20 Hz with the PNI TCM's noise and 0.1 deg resolution
   (:class:`CompassModel`, the draws of :meth:`sim.compass_emulator.TcmEmulator.data_frame`).
-* **Navigator**: :class:`services.navigator.core.Navigator` fed exactly as
-  ``services/navigator/main.py`` feeds it: heading from the dual-antenna
-  gnss/heading when fresh (0.3 s) else the compass, the antenna moved to the control
-  point with the lever arm and the compass's roll and pitch
-  (:func:`control_point_from_antenna`), ``measured_east/north`` = the antenna (the
+* **Navigator**: :class:`services.navigator.core.NavigatorNode`, the object the
+  navigator service drives: heading from the dual-antenna gnss/heading when fresh
+  (0.3 s, quality > 0) else the compass, the antenna moved to the control point
+  with the lever arm and the compass's roll and pitch, the resume on the first
+  usable pose, the RTK float grace; ``measured_east/north`` = the antenna (the
   paper's lateral error D), and :meth:`Navigator.record_truth` with the true
   control point at every fix.
+* **Supervisor**: :class:`services.supervisor.core.Supervisor` fed every stream
+  as the supervisor service feeds it, its timer at 50 Hz (the mode rate), every
+  required service alive; an :class:`Operator` asks for auto (and again after a
+  trip), so a run engages, trips and re-engages by the shipped rules. Studies
+  that must steer whatever the rules say use a :class:`StandingGrant` instead
+  (``LockstepSettings.supervisor`` False).
 * **Steering**: :class:`services.steering.core.TrackedSteering` (request per fix,
   PID per compass sample, steer/command at 50 Hz) or
-  :class:`~services.steering.core.WheeledSteering` with the actuator monitor on the
-  ECU's 50 Hz status, as ``services/steering/main.py`` wires them.
-* **Actuator path** (the bridges' mapping, :mod:`bridge.core`): tracked, the latest
-  steer/command at the serial bridge's 50 Hz tick -> :func:`bridge.core.serial_message`
-  (a ValveCommand) -> an RS232 frame (:mod:`protocol.steering_serial`) -> the
-  emulated ATmega128 (:class:`sim.tracked_controller.TrackedControllerEmulator`),
-  which applies it at its 20 Hz loop; wheeled, the CAN bridge's 50 Hz tick ->
-  :func:`bridge.core.can_frame_data` (0x005) -> the ECU firmware.
+  :class:`~services.steering.core.WheeledSteeringNode` (the actuator monitor on
+  the ECU's 50 Hz status, a latched fault -> manual), as the steering service.
+* **Actuator path**: the bridges' :class:`protocol.steering_gate.SteeringGate`
+  (grant age, latch, fresh commands, the local torque trip) and their frames:
+  tracked, at the serial bridge's 50 Hz tick :func:`~protocol.steering_gate.serial_message`
+  -> an RS232 frame -> the emulated ATmega128
+  (:class:`sim.tracked_controller.TrackedControllerEmulator`), which applies it at its
+  20 Hz loop and reports at 50 Hz (-> steer/status); wheeled, the CAN bridge's
+  50 Hz tick -> :func:`~protocol.steering_gate.can_frame_data` (0x005) -> the ECU
+  firmware, whose 0x006 goes through the bridge's receive path.
 
 Shortcuts, each exact for what is simulated: the serial frames the bridge sends
 between two loop ticks of the tracked controller are coalesced into the last one
 (the controller's loop only ever uses the latest frame; a change of mode is
 delivered at once); the tracked plant is advanced only when something reads it or
 changes its input (GNSS epoch, compass sample, controller loop), with
-:func:`sim.tracked.step` sub-stepping at the pneumatics' 5 ms; the supervisor's
-grant is taken as held (the bridge decides on the steering service's wanted mode).
-The bus hop (0.5 ms measured) is taken as zero.
+:func:`sim.tracked.step` sub-stepping at the pneumatics' 5 ms. The bus hop
+(0.5 ms measured) is taken as zero. ``tests/test_decisions.py`` drives one
+scenario here and through the real processes and compares the decisions.
 
 Event times are integer microseconds (no drift, no float ties); at equal times the
 sources run in a fixed order. Every random stream is spawned from the seed
@@ -685,6 +693,9 @@ class Operator:
     def on_nav_event(self, run: "_Run", event: NavEvent, now: float) -> None:
         """A scenario hook (nothing by default)."""
 
+    def on_tick(self, run: "_Run", now: float) -> None:
+        """A scenario hook at the supervisor's 50 Hz (nothing by default)."""
+
 
 # -- the run ------------------------------------------------------------------------------------
 
@@ -756,6 +767,7 @@ class _Run:
         self._supervise(self.supervisor.on_steer_status(status, now), now)
 
     def supervisor_tick(self, now: float) -> None:
+        self.operator.on_tick(self, now)
         if self.standing is not None:
             self.vehicle.gate.on_mode(self.standing.mode(now), now)
             return

@@ -49,11 +49,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout-s", type=float, default=240.0, help="give up after this long")
     parser.add_argument("--kill", metavar="SERVICE@SECONDS", action="append", default=[],
                         help="fault injection: SIGKILL a service this long after engaging (repeatable)")
+    parser.add_argument("--gnss-fault", metavar="ROW:QUALITY:SECONDS", default=None,
+                        help="fault injection: when row ROW (0 = the first) starts, the receiver reports GGA "
+                             "quality QUALITY (e.g. 1 single, 5 float) for SECONDS, then RTK fixed again")
     parser.add_argument("--plain", action="store_true", help="log lines instead of the live dashboard")
 
 
 class _Abort(Exception):
     """The demo cannot go on; the reason has been printed."""
+
+
+@dataclass(frozen=True)
+class GnssFault:
+    """``--gnss-fault``: the receiver loses RTK fixed on a row, for a while."""
+
+    row: int
+    quality: int
+    duration_s: float
+
+    @classmethod
+    def parse(cls, text: str) -> "GnssFault":
+        try:
+            row, quality, duration = text.split(":")
+            fault = cls(int(row), int(quality), float(duration))
+        except ValueError as err:
+            raise ValueError(f"--gnss-fault {text!r}: expected ROW:QUALITY:SECONDS, e.g. 1:1:2") from err
+        if fault.row < 0 or not 0 <= fault.quality <= 8 or not 0.0 < fault.duration_s <= 600.0:
+            raise ValueError(f"--gnss-fault {text!r}: ROW >= 0, QUALITY in 0..8, SECONDS in (0, 600]")
+        return fault
 
 
 @dataclass
@@ -69,6 +92,7 @@ class LiveState:
     alive: set[str] = field(default_factory=set)
     complete: bool = False
     events: list[str] = field(default_factory=list)
+    rows_started: set[int] = field(default_factory=set)
     engagements: int = 0
     interruptions: list[str] = field(default_factory=list)
 
@@ -92,6 +116,11 @@ def run(args: argparse.Namespace) -> int:
         except ValueError:
             print(f"rowpilot demo: --kill {item!r}: expected SERVICE@SECONDS", file=sys.stderr)
             return 2
+    try:
+        args.gnss_fault = GnssFault.parse(args.gnss_fault) if args.gnss_fault else None
+    except ValueError as err:
+        print(f"rowpilot demo: {err}", file=sys.stderr)
+        return 2
     try:
         return asyncio.run(_demo(args, vehicle, scenario, kills))
     except KeyboardInterrupt:
@@ -179,10 +208,14 @@ async def _demo(args: argparse.Namespace, vehicle: str, scenario: DemoScenario,
             cfg_file = work / "vehicle.toml"
             cfg_file.write_text(vehicle_toml(scenario, vehicle, connect, devices, str(work / "events.jsonl"),
                                              str(mission_file)))
+            # The recorder first, so that demo.mcap holds everything from the
+            # navigator's mission_loaded on.
+            bus = await ZenohBus.connect(ZenohSettings(connect=(connect,)))
+            tokens = bus.subscribe_liveliness(keys.health("recorder"))
+            await start(child("record", ["record", *common, "--out", str(out / "demo.mcap"), keys.everything()]))
+            await _wait_alive(tokens, 30.0)
             for name in _services(scenario.kind):
                 await start(child(name, [name, "--config", str(cfg_file), "--log-level", "INFO"]))
-            await start(child("record", ["record", *common, "--out", str(out / "demo.mcap"), keys.everything()]))
-            bus = await ZenohBus.connect(ZenohSettings(connect=(connect,)))
             code = await _operate(args, bus, keys, scenario, state, sup, kills, stop, out, work)
             await sup.stop_all()
             for t in tasks:
@@ -196,6 +229,19 @@ async def _demo(args: argparse.Namespace, vehicle: str, scenario: DemoScenario,
             bus.close()
         await sup.stop_all()
     return code
+
+
+async def _wait_alive(tokens, timeout_s: float) -> None:
+    """Until a liveliness token of ``tokens`` is present."""
+    async def alive() -> None:
+        async for change in tokens:
+            if change.alive:
+                return
+    try:
+        await asyncio.wait_for(alive(), timeout_s)
+    except TimeoutError:
+        print(f"rowpilot demo: the recorder did not come up within {timeout_s:.0f} s", file=sys.stderr)
+        raise _Abort from None
 
 
 # -- operating the vehicle ------------------------------------------------------------------
@@ -223,6 +269,8 @@ def _ingest(state: LiveState, key: str, payload: bytes) -> None:
         elif signal_ is Signal.NAV_EVENTS:
             ev = m.decode(payload, m.NavEvent, key)
             state.events.append(f"{ev.kind.value}" + (f" row {ev.row}" if ev.row is not None else ""))
+            if ev.kind is m.NavEventKind.ROW_STARTED and ev.row is not None:
+                state.rows_started.add(ev.row)
             if ev.kind is m.NavEventKind.MISSION_COMPLETE:
                 state.complete = True
         elif signal_ is Signal.GNSS_FIX:
@@ -290,6 +338,9 @@ async def _operate(args, bus: ZenohBus, keys: KeySpace, scenario: DemoScenario, 
     engaged_at: float | None = None
     next_engage = 0.0
     last_reply = ""
+    fault: GnssFault | None = args.gnss_fault
+    fault_until: float | None = None
+    control = bus.publisher(keys.key(Signal.SIM_CONTROL))
     live = None
     if not args.plain and sys.stdout.isatty():
         from rich.live import Live
@@ -322,6 +373,15 @@ async def _operate(args, bus: ZenohBus, keys: KeySpace, scenario: DemoScenario, 
                         state.events.append("engaged by the demo operator")
                         if engaged_at is None:
                             engaged_at = time.monotonic()
+            if fault is not None and fault_until is None and fault.row in state.rows_started:
+                control.send(m.SimControl(stamp=time.time(), gnss_quality=fault.quality))
+                fault_until = now + fault.duration_s
+                state.events.append(f"fault injection: GNSS quality {fault.quality} for {fault.duration_s:g} s")
+                state.interruptions.append(f"GNSS quality {fault.quality} on row {fault.row} at {elapsed:.1f} s")
+            if fault is not None and fault_until is not None and now >= fault_until:
+                control.send(m.SimControl(stamp=time.time(), gnss_quality=int(m.GgaFixQuality.RTK_FIXED)))
+                state.events.append("fault injection: GNSS back to RTK fixed")
+                fault = None
             for name, when in list(kills):
                 if engaged_at is not None and time.monotonic() - engaged_at >= when:
                     kills.remove((name, when))
