@@ -1,5 +1,5 @@
 # rowpilot in containers: one container per service, plus the Zenoh router and the
-# simulator standing in for the hardware (DESIGN.md, Deployment).
+# simulator standing in for the hardware (docs/design.md, "Deployment").
 #
 #   docker-compose -f deploy/docker-compose.yml build
 #   docker-compose -f deploy/docker-compose.yml up            # tracked orchard sprayer

@@ -12,5 +12,12 @@ import name               folder          layer
 ``rowpilot.sim``          ``sim/``        plants, device emulators, the lockstep simulator
 ``rowpilot.bench``        ``rowpilot/``   benchmarks
 ``rowpilot.demo``         ``rowpilot/``   the simulated mission
+``rowpilot.cli``          ``rowpilot/``   the ``rowpilot`` command (``commands``: its table)
 ========================  ==============  ==============================================
+
+The layers (which part may import which) are import-linter contracts in
+pyproject.toml ``[tool.importlinter]``, checked by ``./run lint``. What each part
+needs installed: the vehicle services the base dependencies only; the simulator
+the ``sim`` extra; monitor, record, replay, report and calibrate the ``tools``
+extra; bench and demo both (``pip install "rowpilot[sim,tools]"``).
 """

@@ -266,7 +266,7 @@ async def test_local_torque_trip_is_immediate_and_latched(status):
         msg = await rig.frame()
         assert msg.data[0] == EcuMode.MANUAL
         # From the bridge's receipt of the status (the stamp of the steer/status it
-        # published for it) to the manual frame on the bus: issue 7's < 5 ms.
+        # published for it) to the manual frame on the bus: the < 5 ms goal.
         received = next(s.stamp for s in reversed(rig.statuses()) if s.link_ok and s.torque_mv == status_torque(status))
         latency_s = msg.timestamp - received
         assert latency_s < 0.005, f"manual {latency_s * 1000:.2f} ms after the status"
@@ -584,7 +584,7 @@ async def test_bridge_process_end_to_end(tmp_path, router_endpoint, processes):
         received = next(f for f in frames if not f.sent and f.data == trip_status)
         reaction = next(f for f in tx if f.stamp >= received.stamp)
         assert reaction.data[0] == EcuMode.MANUAL
-        # On the bridge's own clock. Issue 7's 5 ms goal is asserted in process above and
+        # On the bridge's own clock. The 5 ms goal is asserted in process above and
         # measured by `rowpilot bench steering`; a real process on a loaded 2-core machine
         # is held to docs/design.md's 20 ms (torque crossing -> manual frame).
         assert reaction.stamp - received.stamp < 0.02

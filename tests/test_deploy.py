@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import importlib.util
 import json
 import os
 import queue
@@ -36,7 +35,7 @@ from conftest import REPO, free_port, zenoh_config
 from rowpilot.protocol.keys import KeySpace, Signal
 from rowpilot.protocol.messages import VehicleKind
 from rowpilot.services import health
-from rowpilot.cli import COMMANDS, Command, build_parser
+from rowpilot.cli import build_parser
 from rowpilot.demo.scenario import DemoScenario
 from rowpilot.services.navigator.mission import save_mission
 from rowpilot.services.runtime.config import ZenohSettings, load_vehicle_config
@@ -53,12 +52,6 @@ DEVICE_READERS = {"gnss", "compass", "bridge-serial", "bridge-can"}
 ROUTER_PORT_IN_CONTAINERS = 7447
 ENDPOINT_RE = re.compile(r"\b(tcp|tls)/([A-Za-z0-9_.\-]+):(\d+)")
 WAIT_S = 30.0
-
-
-def built(name: str) -> bool:
-    """Whether ``rowpilot <name>``'s module has landed (as the CLI decides it)."""
-    cmd: Command = next(c for c in COMMANDS if c.name == name)
-    return importlib.util.find_spec(cmd.module) is not None
 
 
 # -- docker-compose --------------------------------------------------------------------
@@ -192,23 +185,18 @@ def test_image_provides_every_path_compose_uses(compose, compose_tractor):
         assert (REPO / copied).exists(), copied
 
 
-def parse_rowpilot(argv: list[str], built: bool) -> Any:
-    """Parse a ``rowpilot ...`` argv with the real CLI parser. A command not built
-    yet has only the common options: deploy/ may give it nothing else."""
+def parse_rowpilot(argv: list[str]) -> Any:
+    """Parse a ``rowpilot ...`` argv with the real CLI parser."""
     parser = build_parser()
-    if built:
-        try:
-            return parser.parse_args(argv[1:])
-        except SystemExit as err:
-            raise AssertionError(f"rowpilot does not accept {shlex.join(argv)}") from err
-    args, rest = parser.parse_known_args(argv[1:])
-    assert rest == [], (argv[1], rest)
-    return args
+    try:
+        return parser.parse_args(argv[1:])
+    except SystemExit as err:
+        raise AssertionError(f"rowpilot does not accept {shlex.join(argv)}") from err
 
 
 def test_every_compose_command_and_healthcheck_parses(compose):
     for name, svc in compose["services"].items():
-        args = parse_rowpilot(command_argv(svc["command"]), built(name))
+        args = parse_rowpilot(command_argv(svc["command"]))
         check = healthcheck_argv(svc["healthcheck"]["test"])
         assert check[:3] == ["python", "-m", "rowpilot.services.health"], check
         hargs = health.build_parser().parse_args(check[3:])
@@ -311,20 +299,17 @@ def expect_data_from_devices(loc: Localizer) -> None:
 
 
 def test_compose_services_run_as_local_processes(compose, compose_tractor, processes, tmp_path):
-    """Every built service of the default set (tracked sprayer) and of the wheeled
+    """Every service of the default set (tracked sprayer) and of the wheeled
     profile (the CAN bridge, with the tractor's config) against one router. All
     start at once: clients retry until the router answers and readers reopen
     their devices until the sim has made them, as they would in compose."""
     loc = Localizer(tmp_path, free_port(), free_port())
     replay = {n: s for n, s in compose["services"].items() if not s.get("profiles")}
     replay.update({n: s for n, s in compose_tractor["services"].items() if s.get("profiles")})
-    assert all(built(n) for n in ("router", "sim", "gnss", "compass", "bridge-serial"))
     # The operator's mission, as the missions volume would hold it (the demo's).
     save_mission(DemoScenario.default(VehicleKind.TRACKED).mission(), tmp_path / "missions" / "mission.json")
     running: dict[str, tuple[subprocess.Popen, list[str], dict[str, str]]] = {}
     for name, svc in replay.items():
-        if not built(name):
-            continue  # its command was checked by the parser; nothing to run yet
         env = dict(os.environ, **{k: str(v) for k, v in (svc.get("environment") or {}).items()})
         argv = loc.argv(command_argv(svc["command"]))
         with open(tmp_path / f"{name}.log", "w") as log:
@@ -446,11 +431,11 @@ def test_systemd_services_restart_and_parse():
     for service in _vehicle_services():
         argv = shlex.split(template.replace("%i", service))
         assert argv[0] == "/opt/rowpilot/.venv/bin/rowpilot"
-        args = parse_rowpilot(["rowpilot", *argv[1:]], built(service))
+        args = parse_rowpilot(["rowpilot", *argv[1:]])
         assert args.config == "/etc/rowpilot/vehicle.toml"
         assert args.zenoh_config == "/etc/rowpilot/zenoh/service-client.json5"
     router = shlex.split(unit_file(SYSTEMD / "rowpilot-router.service")["Service"]["ExecStart"][0])
-    rargs = parse_rowpilot(["rowpilot", *router[1:]], True)
+    rargs = parse_rowpilot(["rowpilot", *router[1:]])
     # --listen replaces the file's endpoints: the unit must name the same ones.
     router_doc = json5.loads((ZENOH_DIR / "router-ipc.json5").read_text())
     assert rargs.listen == router_doc["listen"]["endpoints"]

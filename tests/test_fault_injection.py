@@ -1,4 +1,4 @@
-"""Fault injection on the whole wheeled vehicle (issue 7 part 4).
+"""Fault injection on the whole wheeled vehicle.
 
 Real processes over Zenoh on loopback: a router (this process), the simulator
 with a tap on its CAN bus (sim/bus_tap.py: the ECU emulator behind
@@ -10,7 +10,7 @@ sees auto frames on the bus, injects one fault and times it to the first manual
 frame (0x005 Data[0] != 2) read off the bus, then checks that no frame with
 mode 2 follows it until the next engage request.
 
-Bounds are the goals (docs/design.md "Safety rules", issue 7) with room for a loaded
+Bounds are the goals (docs/design.md "Safety rules") with room for a loaded
 2-core CI machine; the goals themselves are measured by ``rowpilot bench safety``
 (docs/safety.md).
 """

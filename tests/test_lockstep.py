@@ -121,7 +121,7 @@ def test_wheeled_field_closed_loop_every_controller(name):
 
 
 def test_rowpilot_tracked_holds_the_line_without_the_limit_cycle():
-    """Issue 5: the demo's +-15 cm oscillation (12 m wavelength) at 2 km/h is gone."""
+    """The demo's +-15 cm oscillation (12 m wavelength) at 2 km/h is gone."""
     result = run_lockstep(orchard_plan(rows=1, row_length_m=30.0),
                           LockstepSettings(controller="rowpilot", speed_kmh=2.0, seed=2, start_behind_m=2.0))
     assert result.completed

@@ -1,4 +1,4 @@
-"""Recording, replay and report (issue 9): the MCAP layout, a file cut short by a
+"""Recording, replay and report: the MCAP layout, a file cut short by a
 kill, the replay schedule, the per-row figures, and real processes over Zenoh:
 record -> (SIGTERM) -> read back -> replay -> record again -> report, and a
 recorder SIGKILLed while a service publishes."""

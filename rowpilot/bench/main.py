@@ -30,15 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     for name, (module, summary) in BENCHES.items():
         p = sub.add_parser(name, help=summary, description=summary)
         p.add_argument("--json", action="store_true", help="print one JSON document")
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as err:
-            if err.name != module:
-                raise
-            p.set_defaults(_bench_built=False)
-            continue
-        mod.add_arguments(p)
-        p.set_defaults(_bench_built=True)
+        importlib.import_module(module).add_arguments(p)
 
 
 def print_figures(doc: dict, indent: str = "") -> None:
@@ -56,9 +48,6 @@ def print_figures(doc: dict, indent: str = "") -> None:
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
-    if not args._bench_built:
-        print(f"rowpilot bench {args.bench}: not built yet", file=sys.stderr)
-        return 2
     mod = importlib.import_module(BENCHES[args.bench][0])
     doc = asyncio.run(mod.run(args))
     if args.json:

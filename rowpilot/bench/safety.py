@@ -36,7 +36,7 @@ Figures (``n``, ``median``, ``p99``, ``max`` in ms, services/runtime/stats.py):
 - ``records_lost``: tap records neither received nor fetched again from the
   harness's history (must be 0, or the count above would not be proven);
   ``records_refetched``: those Zenoh dropped under load and fetched again.
-- ``goals_met``: each figure against its goal (issue 7): torque p99 < 20 ms end
+- ``goals_met``: each figure against its goal: torque p99 < 20 ms end
   to end and < 5 ms from the bridge's receipt; status silence p99 <= 210 ms;
   every kill p99 < 250 ms; no auto frame after a trip.
 
@@ -87,7 +87,7 @@ KILLABLE: Final = ("gnss", "navigator", "steering", "bridge-can", "supervisor")
 DRIVER_TORQUE_NM: Final = 15.0  # 80 mV/N·m (sim/wheeled.py): 1200 mV, a driver grabbing the wheel
 STATUS_PERIOD_S: Final = 0.02  # 0x006 at 50 Hz (spec)
 AUTO_FRAMES_TO_CONFIRM: Final = 5  # engaged = this many consecutive mode-2 frames on the bus
-# Issue 7's goals (docs/design.md "Timing goal"; the 200 ms rules plus 10 ms).
+# The safety goals (docs/design.md "Timing goal"; the 200 ms rules plus 10 ms).
 GOAL_TORQUE_MS: Final = 20.0
 GOAL_BRIDGE_MS: Final = 5.0
 GOAL_SILENCE_MS: Final = 210.0
@@ -161,7 +161,7 @@ async def _measure(rig: VehicleRig, args: argparse.Namespace) -> dict:
 
 def _goals(torque: list[float], receipt: list[float], silence: list[float], kills: dict[str, list[float]],
            auto_after: int) -> dict[str, bool]:
-    """Issue 7's benchmark goals, each true when met (p99 of what was measured)."""
+    """The safety benchmark goals, each true when met (p99 of what was measured)."""
     def p99(values: list[float]) -> float:
         return summary(values)["p99"] if values else math.nan
 

@@ -4,7 +4,7 @@ The paper's full 3-row orchard run (rows 5 m apart, 70 m long, pivot turns;
 228 m) at 2 km/h with the tracked sprayer, once per controller, and a wheeled
 3-pass field run at 8 km/h. Speed is simulated time over this process's CPU time
 (x real time on one core: other load on the machine does not count against it);
-wall-clock figures are given too. Goal (issue 4): the orchard run at least 200x
+wall-clock figures are given too. Goal: the orchard run at least 200x
 faster than real time.
 """
 

@@ -1,5 +1,5 @@
 """``rowpilot monitor``: a live terminal dashboard of one vehicle or of every vehicle
-seen under ``rowpilot/**`` (issue 9), and ``--once --json`` snapshots for scripts.
+seen under ``rowpilot/**``, and ``--once --json`` snapshots for scripts.
 
 - ``state.py``: the pure model (:class:`~services.monitor.state.VehicleSnapshot`,
   :class:`~services.monitor.state.Fleet`) updated from decoded messages and

@@ -6,7 +6,7 @@ role reads everything and may call only supervisor/engage). It therefore does
 its credentials would not allow and which would make it look like part of the
 vehicle.
 
-Staying current over a slow link (issue 9): every key class has its own small
+Staying current over a slow link: every key class has its own small
 ``DROP_OLDEST`` inbox; each frame drains every inbox, counts every arrival (for
 rates) but decodes only the newest sample per key of the state streams, so a
 backlog costs at most one inbox's worth of cheap work and the screen shows the

@@ -12,7 +12,7 @@ off from the laptop's; docs/design.md key space: ``stamp`` is when the data was
 taken). The one exception is :attr:`VehicleSnapshot.lag_s`, which compares the
 vehicle's stamp with the receipt time and says so.
 
-Reachability (issue 9: "says clearly when the vehicle is unreachable"): every
+Reachability ("says clearly when the vehicle is unreachable"): every
 service publishes ``diag/<service>`` once a second (docs/architecture.md), so a
 vehicle whose services run always sends something; silence longer than
 ``reachable_timeout_s`` means the link or the vehicle is gone.

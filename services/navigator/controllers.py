@@ -118,7 +118,7 @@ class RateLimits:
     follows that ramp, ``period_s`` per request) to the new target, so the wheel
     gets there in about 1 / gain s; tracked, the heading change itself.
 
-    (Until issue 5 the wheeled change was the step of the request since the last
+    (Before the lockstep fit the wheeled change was the step of the request since the last
     one: a turn entry asked 31 deg once at the top rate, then crept towards it at
     the slowest 0.157 rad/s as the later requests changed little, and the tractor
     ran 2 m wide of its 4.5 m U-turns at 8 km/h.)
@@ -503,7 +503,7 @@ class RowpilotParams:
 
     latency_s: float = 0.15  # beyond the fix age: receiver output (< 25 ms) + actuator response
     distance_min_m: float = 2.0
-    distance_time_s: float = 0.8  # wheeled; 1.2 until issue 5 (lockstep: 8 km/h passes 0.06 -> 0.05 m)
+    distance_time_s: float = 0.8  # wheeled; 1.2 before the lockstep fit (lockstep: 8 km/h passes 0.06 -> 0.05 m)
     damping: float = 0.9
     preview_s: float = 0.5  # curvature feed-forward taken this far ahead (the steering's travel time)
     corner_radius_factor: float = 1.2  # corners are rounded at this times the vehicle's turn radius

@@ -1,4 +1,4 @@
-"""Recording, replay and reports (issue 9).
+"""Recording, replay and reports.
 
 - ``mcapio``: the one place that writes and reads rowpilot MCAP files.
 - ``record`` / ``replay``: the ``rowpilot record`` and ``rowpilot replay`` shells.

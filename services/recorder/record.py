@@ -1,5 +1,5 @@
 """``rowpilot record [--out FILE.mcap] [KEYEXPR]``: every sample under a key
-expression, with its Zenoh timestamp, into an MCAP file (issue 9).
+expression, with its Zenoh timestamp, into an MCAP file.
 
 The recorder is an ordinary service (``health/recorder``, ``diag/recorder``) that
 subscribes to ``KEYEXPR`` (default ``rowpilot/<vehicle>/**``) and appends each

@@ -1,5 +1,5 @@
 """``rowpilot replay FILE.mcap``: republish a recording onto Zenoh with its
-original timing, or faster (issue 9).
+original timing, or faster.
 
 Payload bytes go out unchanged, on the recorded keys (optionally under another
 vehicle id: ``--remap-vehicle``), in file order, which is the order the recorder

@@ -1,4 +1,4 @@
-"""``rowpilot report FILE.mcap [--out DIR]``: the paper-style results of a run (issue 9).
+"""``rowpilot report FILE.mcap [--out DIR]``: the paper-style results of a run.
 
 Writes into DIR (default ``<FILE>-report/`` next to the file):
 

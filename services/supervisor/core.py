@@ -400,7 +400,7 @@ def check_nav_fresh(p: SupervisorParams, o: Observations, now: float) -> Failure
 
 
 def check_nav_ready(nav: NavState) -> Failure | None:
-    """Issue 7: navigator ready with a mission (a finished mission is not one)."""
+    """Navigator ready with a mission (a finished mission is not one)."""
     if nav.ready and not nav.done:
         return None
     why = "mission complete" if nav.done else "navigator not ready"
@@ -499,7 +499,7 @@ def trip_failures(p: SupervisorParams, o: Observations, mode: Mode, mode_since: 
 
 
 def engage_failures(p: SupervisorParams, o: Observations, now: float) -> list[Failure]:
-    """Every engage precondition that does not hold (issue 7: fresh RTK fixed
+    """Every engage precondition that does not hold (fresh RTK fixed
     position, fresh heading, navigator ready, steering and bridge alive, ECU
     healthy and in manual, hands off the wheel, speed in range). Each is at least
     as strict as the matching trip, so an engage never trips at once."""
@@ -616,7 +616,7 @@ class Supervisor:
     def start(self, now: float, last_run: LastRun, last_mode: Mode | None = None,
               torn_last_line: bool = False) -> Outputs:
         """Log the start and how the last run ended (from the event log's tail).
-        The supervisor is in manual whatever the last run was in (issue 7)."""
+        The supervisor is in manual whatever the last run was in."""
         now = self._evaluate(now)
         how = last_run.value if last_mode is None else f"{last_run.value} in {last_mode.value}"
         self._reason = f"start (last run: {how})"
