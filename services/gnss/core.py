@@ -13,6 +13,7 @@ import datetime as dt
 import math
 from dataclasses import dataclass
 
+from rowpilot.protocol.angles import wrap_heading_deg
 from rowpilot.protocol.geodesy import LocalFrame
 from rowpilot.protocol.messages import GgaFixQuality, GnssFix, GnssHeading
 from rowpilot.protocol.nmea import GnssEpoch
@@ -51,7 +52,7 @@ class GnssCore:
         if epoch.heading_deg is not None:
             # HDT has no quality of its own: it is as good as the epoch's fix.
             quality = epoch.heading_quality if epoch.heading_quality is not None else epoch.quality
-            heading = GnssHeading(stamp=epoch.stamp, heading_deg=epoch.heading_deg % 360.0, quality=quality,
+            heading = GnssHeading(stamp=epoch.stamp, heading_deg=wrap_heading_deg(epoch.heading_deg), quality=quality,
                                   source="receiver")
         return fix, heading
 
@@ -81,7 +82,7 @@ class GnssCore:
             north_m=north,
             up_m=up,
             speed_mps=epoch.speed_mps,
-            course_deg=(epoch.course_deg % 360.0) if epoch.course_deg is not None else None,
+            course_deg=wrap_heading_deg(epoch.course_deg) if epoch.course_deg is not None else None,
             utc_tod_s=_seconds_of_day(epoch.utc_time),
             receiver_time_s=receiver_time,
             diff_age_s=epoch.diff_age_s,

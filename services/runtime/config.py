@@ -30,6 +30,7 @@ import msgspec.inspect
 import msgspec.structs
 from msgspec import Meta
 
+from rowpilot.protocol.safety import COMMAND_TIMEOUT_MAX_S, GRANT_MAX_AGE_S, STEERING_LINK_TIMEOUT_S
 from rowpilot.protocol.errors import InvalidKeyError
 from rowpilot.protocol.keys import validate_vehicle_id
 from rowpilot.protocol.messages import VehicleKind
@@ -155,7 +156,7 @@ class CanConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only
     rate_hz: Annotated[float, Meta(ge=10.0, le=200.0, description="the ECU times out after 200 ms")] = 50.0
     # A steer/command older than this (by receipt) is not sent as auto: 5 periods
     # of the steering service's 50 Hz.
-    command_timeout_s: Annotated[float, Meta(ge=0.02, le=0.2)] = 0.1
+    command_timeout_s: Annotated[float, Meta(ge=0.02, le=COMMAND_TIMEOUT_MAX_S)] = 0.1
     reconnect_initial_s: Annotated[float, Meta(ge=0.01, le=10.0)] = 0.1
     reconnect_max_s: Annotated[float, Meta(ge=0.01, le=60.0)] = 2.0
     slcan_sleep_after_open_s: Annotated[float, Meta(ge=0.0, le=5.0)] = 0.0
@@ -171,7 +172,7 @@ class SerialSteeringConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=Tr
     baud: Annotated[int, Meta(gt=0, description="a baud rate")] = 115200
     # docs/protocol-rs232.md: 50 Hz default, 10 Hz minimum
     rate_hz: Annotated[float, Meta(ge=10.0, le=200.0, description="docs/protocol-rs232.md: 10 Hz minimum")] = 50.0
-    command_timeout_s: Annotated[float, Meta(ge=0.02, le=0.2)] = 0.1
+    command_timeout_s: Annotated[float, Meta(ge=0.02, le=COMMAND_TIMEOUT_MAX_S)] = 0.1
     reconnect_initial_s: Annotated[float, Meta(ge=0.01, le=10.0)] = 0.1
     reconnect_max_s: Annotated[float, Meta(ge=0.01, le=60.0)] = 2.0
     realtime_priority: Annotated[int, Meta(ge=0, le=99, description="0 = normal scheduling, else SCHED_FIFO")] = 0
@@ -240,7 +241,7 @@ class SupervisorConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     """
 
     torque_threshold_mv: Annotated[float, Meta(gt=0.0, le=5000.0)] = 800.0
-    status_timeout_s: Annotated[float, Meta(gt=0.0, le=5.0)] = 0.2
+    status_timeout_s: Annotated[float, Meta(gt=0.0, le=5.0)] = STEERING_LINK_TIMEOUT_S
     # Stale = older than this many periods of the stream (gnss at gnss.rate_hz, ...).
     stale_periods: Annotated[float, Meta(ge=1.0, le=20.0)] = 3.0
     # RTK float is tolerated this long, by the supervisor and the navigator alike.
@@ -251,7 +252,7 @@ class SupervisorConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     headland_safe_distance_m: Annotated[float, Meta(gt=0.0, le=5.0)] = 1.0
     min_speed_mps: Annotated[float, Meta(ge=0.0, le=15.0)] = 0.1
     max_speed_mps: Annotated[float, Meta(gt=0.0, le=15.0)] = 4.0
-    grant_ttl_s: Annotated[float, Meta(gt=0.0, le=0.2, description="the bridge's 200 ms rule")] = 0.2
+    grant_ttl_s: Annotated[float, Meta(gt=0.0, le=GRANT_MAX_AGE_S, description="the bridge's 200 ms rule")] = GRANT_MAX_AGE_S
     mode_rate_hz: Annotated[float, Meta(ge=20.0, le=1000.0, description="docs/design.md: at least 20 Hz")] = 50.0
     event_log: Annotated[str, Meta(pattern=_NON_BLANK, description="a non-empty path")] = "rowpilot-events.jsonl"
     event_log_max_bytes: Annotated[int, Meta(ge=4096)] = 10_000_000
