@@ -76,7 +76,7 @@ async def main(ctx: ServiceContext, mission: Mission, controller) -> None:
     attitudes = ctx.bus.subscribe(keys.key(Signal.COMPASS_ATTITUDE), maxsize=INPUT_INBOX, overflow=Overflow.DROP_OLDEST)
     req_pub = ctx.bus.publisher(keys.key(Signal.NAV_STEER_REQUEST))
     state_pub = ctx.bus.publisher(keys.key(Signal.NAV_STATE))
-    events_pub = ctx.bus.publisher(keys.key(Signal.NAV_EVENTS))
+    events_pub = ctx.bus.publisher(keys.key(Signal.NAV_EVENTS), block=True)  # few, and none may be lost
     plan_pub = ctx.bus.publisher(keys.key(Signal.NAV_PLAN))
     loaded = node.start(ctx.clock())
     events_pub.send(loaded)

@@ -53,8 +53,9 @@ class _Shell:
         self.log = event_log
         keys = ctx.keys
         self.mode_pub = ctx.bus.publisher(keys.key(Signal.SUPERVISOR_MODE))
-        self.alarm_pub = ctx.bus.publisher(keys.key(Signal.SUPERVISOR_ALARM))
-        self.event_pub = ctx.bus.publisher(keys.key(Signal.SUPERVISOR_EVENTS))
+        # Alarms and events are few and must not be lost to a congested link (block, not drop).
+        self.alarm_pub = ctx.bus.publisher(keys.key(Signal.SUPERVISOR_ALARM), block=True)
+        self.event_pub = ctx.bus.publisher(keys.key(Signal.SUPERVISOR_EVENTS), block=True)
 
     def _append(self, out: Outputs) -> str | None:
         """One write + fsync per decision; the error text when it failed."""
