@@ -96,3 +96,19 @@ def test_bad_config_exits_2(tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert "vehicle.kind" in proc.stderr
+
+
+def test_bench_footprint_reports_a_lean_service():
+    """`rowpilot bench footprint`: figures for a vehicle service, in a fresh
+    process; its RSS once started stays well below the old 67 MB (everything
+    imported) and its import list holds none of the tools' libraries."""
+    import json
+
+    proc = subprocess.run([sys.executable, "-m", "rowpilot", "bench", "footprint", "--json", "--services",
+                           "supervisor", "--repeat", "1"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    row = doc["import"]["supervisor"]
+    assert row["heavy"] == []
+    assert 0 < row["rss_mb"] < 40, row
+    assert set(doc["baselines"]) == {"python", "import zenoh", "zenoh session"}
