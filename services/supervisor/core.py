@@ -93,6 +93,9 @@ class EventKind(str, enum.Enum):
     MODE = "mode"
     ALARM = "alarm"
     ENGAGE_REQUEST = "engage_request"
+    # Written by the shell: the first line on disk after the log could not be
+    # written (detail: since, error, unlogged_events), before the recovery's events.
+    EVENT_LOG_RESUMED = "event_log_resumed"
 
 
 class LastRun(str, enum.Enum):
@@ -533,8 +536,9 @@ def engage_failures(p: SupervisorParams, o: Observations, now: float) -> list[Fa
 
 # Codes that raise an alarm even in manual (no trip: already manual). A steering
 # controller still in auto long after the grant expired means the second line
-# (bridge grant / ECU timeout) has failed: the operator must know.
-_MANUAL_ALARM_CODES: Final = frozenset({AlarmCode.ECU_MODE_MISMATCH.value})
+# (bridge grant / ECU timeout) has failed: the operator must know. So must an
+# event log that cannot be written: decisions are going unrecorded.
+_MANUAL_ALARM_CODES: Final = frozenset({AlarmCode.ECU_MODE_MISMATCH.value, AlarmCode.EVENT_LOG_FAILED.value})
 
 
 # -- the state machine -----------------------------------------------------------------
