@@ -27,6 +27,7 @@ import argparse
 import asyncio
 import functools
 import logging
+import secrets
 import re
 import threading
 import time
@@ -52,6 +53,7 @@ from rowpilot.protocol.steering_gate import (
 from rowpilot.services.runtime.bus import Inbox, Overflow, Sample
 from rowpilot.services.runtime.schedule import Schedule
 from rowpilot.services.runtime.config import CanConfig, VehicleConfig, replace_section
+from rowpilot.services.runtime.grant_key import load_or_create_grant_key
 from rowpilot.services.runtime.errors import ConfigError, DeviceError
 from rowpilot.services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
 
@@ -114,17 +116,19 @@ def with_overrides(cfg: VehicleConfig, args: argparse.Namespace) -> VehicleConfi
 def run(args: argparse.Namespace) -> int:
     try:
         cfg = with_overrides(resolve_config(args, default_kind=m.VehicleKind.WHEELED), args)
+        key = load_or_create_grant_key(cfg.security.grant_key_file)
     except ConfigError as err:
         setup_logging(args.log_level)
         log.error("%s", err)
         return EXIT_CONFIG
     setup_logging(args.log_level)
     apply_realtime_priority(cfg.can.realtime_priority, SERVICE)  # before any thread starts: they inherit it
-    return run_service(SERVICE, args, main, default_kind=m.VehicleKind.WHEELED, config=cfg)
+    return run_service(SERVICE, args, functools.partial(main, key=key), default_kind=m.VehicleKind.WHEELED,
+                       config=cfg)
 
 
-async def main(ctx: ServiceContext) -> None:
-    await CanBridge(ctx).run()
+async def main(ctx: ServiceContext, key: bytes) -> None:
+    await CanBridge(ctx, key).run()
 
 
 # -- python-can, off the loop ----------------------------------------------------------
@@ -178,7 +182,7 @@ def read_frames(bus: can.BusABC, stop: threading.Event, loop: asyncio.AbstractEv
             if not stop.is_set():
                 _hand_over(loop, on_failure, f"receive failed: {_describe(err)}")
             return
-        if msg is not None and not _hand_over(loop, on_frame, msg, time.time()):
+        if msg is not None and not _hand_over(loop, on_frame, msg, time.monotonic()):
             return
 
 
@@ -221,14 +225,16 @@ class _Link:
 
 
 class CanBridge:
-    def __init__(self, ctx: ServiceContext) -> None:
+    def __init__(self, ctx: ServiceContext, key: bytes) -> None:
         self.ctx = ctx
         self.cfg = ctx.config.can
         if ctx.config.kind is not m.VehicleKind.WHEELED:
             log.warning("bridge-can: vehicle %s is %s; only wheeled steer/command is sent",
                         ctx.config.id, ctx.config.kind.value)
-        self.gate = SteeringGate(GateParams(kind=m.VehicleKind.WHEELED,
-                                            command_timeout_s=self.cfg.command_timeout_s))
+        # Grants are signed with the vehicle's key and answer this bridge's own
+        # challenges (protocol/grant.py): a nonce from the OS's random source per status.
+        self.gate = SteeringGate(GateParams(kind=m.VehicleKind.WHEELED, command_timeout_s=self.cfg.command_timeout_s),
+                                 key, ctx.config.id, lambda: secrets.randbits(63))
         self.torque_threshold_mv = ctx.config.supervisor.torque_threshold_mv
         self.period_s = 1.0 / self.cfg.rate_hz
         self.meter = PeriodMeter()
@@ -342,7 +348,7 @@ class CanBridge:
     def _publish_down(self, reason: str, force: bool = False) -> None:
         now = self.ctx.clock()
         if force or now - self._last_down_publish >= DOWN_STATUS_PERIOD_S * 0.9:
-            self.status_pub.send(link_down_status(now, reason))
+            self.status_pub.send(link_down_status(now, reason, self.gate.challenge(now)))
             self._last_down_publish = now
 
     async def _serve(self, bus: can.BusABC) -> str:
@@ -456,7 +462,8 @@ class CanBridge:
         self._track_counter(status)
         self._last_status = status
         self._last_status_at = received
-        self.status_pub.send(steer_status_from_ecu(status, received, self._alarm_text(received)))
+        self.status_pub.send(steer_status_from_ecu(status, received, self._alarm_text(received),
+                                                   self.gate.challenge(received)))
         self.ctx.diag.tick("steer/status", received)
 
     def _local_trip(self, status: EcuStatus, received: float) -> None:

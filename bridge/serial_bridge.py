@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import logging
+import secrets
 from typing import Callable
 
 from rowpilot.bridge.core import PeriodMeter, echo_lag
@@ -44,6 +46,7 @@ from rowpilot.protocol.steering_gate import (
 from rowpilot.services.runtime.bus import Inbox, Overflow, Sample
 from rowpilot.services.runtime.schedule import Schedule
 from rowpilot.services.runtime.config import VehicleConfig, replace_section
+from rowpilot.services.runtime.grant_key import load_or_create_grant_key
 from rowpilot.services.runtime.errors import ConfigError, DeviceError
 from rowpilot.services.runtime.serial_link import SerialLink, SerialSettings
 from rowpilot.services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
@@ -79,28 +82,32 @@ def with_overrides(cfg: VehicleConfig, args: argparse.Namespace) -> VehicleConfi
 def run(args: argparse.Namespace) -> int:
     try:
         cfg = with_overrides(resolve_config(args, default_kind=m.VehicleKind.TRACKED), args)
+        key = load_or_create_grant_key(cfg.security.grant_key_file)
     except ConfigError as err:
         setup_logging(args.log_level)
         log.error("%s", err)
         return EXIT_CONFIG
     setup_logging(args.log_level)
     apply_realtime_priority(cfg.serial_steering.realtime_priority, SERVICE)  # threads started later inherit it
-    return run_service(SERVICE, args, main, default_kind=m.VehicleKind.TRACKED, config=cfg)
+    return run_service(SERVICE, args, functools.partial(main, key=key), default_kind=m.VehicleKind.TRACKED,
+                       config=cfg)
 
 
-async def main(ctx: ServiceContext) -> None:
-    await SerialBridge(ctx).run()
+async def main(ctx: ServiceContext, key: bytes) -> None:
+    await SerialBridge(ctx, key).run()
 
 
 class SerialBridge:
-    def __init__(self, ctx: ServiceContext) -> None:
+    def __init__(self, ctx: ServiceContext, key: bytes) -> None:
         self.ctx = ctx
         self.cfg = ctx.config.serial_steering
         if ctx.config.kind is not m.VehicleKind.TRACKED:
             log.warning("bridge-serial: vehicle %s is %s; only tracked steer/command is sent",
                         ctx.config.id, ctx.config.kind.value)
-        self.gate = SteeringGate(GateParams(kind=m.VehicleKind.TRACKED,
-                                            command_timeout_s=self.cfg.command_timeout_s))
+        # Grants are signed with the vehicle's key and answer this bridge's own
+        # challenges (protocol/grant.py): a nonce from the OS's random source per status.
+        self.gate = SteeringGate(GateParams(kind=m.VehicleKind.TRACKED, command_timeout_s=self.cfg.command_timeout_s),
+                                 key, ctx.config.id, lambda: secrets.randbits(63))
         self.period_s = 1.0 / self.cfg.rate_hz
         self.meter = PeriodMeter()
         self.framer = SerialFramer()
@@ -199,13 +206,13 @@ class SerialBridge:
             lag = echo_lag(self._last_sent_seq, status.echo_seq)
             if lag > ECHO_LAG_ALARM_FRAMES:
                 alarm = f"controller has not accepted the last {lag} host frames"
-        self.status_pub.send(steer_status_from_controller(status, received, alarm))
+        self.status_pub.send(steer_status_from_controller(status, received, alarm, self.gate.challenge(received)))
         self.ctx.diag.tick("steer/status", received)
 
     def _publish_down(self, reason: str, force: bool = False) -> None:
         now = self.ctx.clock()
         if force or now - self._last_down_publish >= DOWN_STATUS_PERIOD_S * 0.9:
-            self.status_pub.send(link_down_status(now, reason))
+            self.status_pub.send(link_down_status(now, reason, self.gate.challenge(now)))
             self._last_down_publish = now
 
     # -- transmit ------------------------------------------------------------------------------

@@ -34,6 +34,7 @@ Fraction = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
 Percent = Annotated[float, msgspec.Meta(ge=0.0, le=100.0)]
 GgaQuality = Annotated[int, msgspec.Meta(ge=0, le=9)]
 Stamp = Annotated[float, msgspec.Meta(ge=0.0)]
+Nonce = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]  # a bridge's grant challenge (protocol/grant.py)
 
 
 class Mode(str, enum.Enum):
@@ -251,19 +252,25 @@ class SteerStatus(Message, frozen=True, kw_only=True):
     valve_flow_pct: Percent | None = None
     counter: NonNegativeInt | None = None
     alarm: str = ""
+    nonce: Nonce | None = None  # the bridge's grant challenge (protocol/grant.py)
 
 
 # -- supervisor ------------------------------------------------------------------------
 
 
 class SupervisorMode(Message, frozen=True, kw_only=True):
-    """The mode and the auto grant. ``grant_until``: UNIX seconds until which the
-    bridge may send auto; None in manual."""
+    """The mode and the auto grant (protocol/grant.py). ``grant_until``: UNIX
+    seconds until which the supervisor means the grant (for people and monitors;
+    a bridge times the grant on its own clock); None in manual. ``nonce``: the
+    bridge challenge it answers (the latest steer/status nonce); ``sig``: the
+    HMAC tag over vehicle, mode, seq and nonce."""
 
     mode: Mode
     reason: str = ""
     grant_until: Stamp | None = None
     seq: NonNegativeInt = 0
+    nonce: Nonce | None = None
+    sig: Annotated[str, msgspec.Meta(max_length=64)] = ""
 
 
 class SupervisorAlarm(Message, frozen=True, kw_only=True):

@@ -32,9 +32,11 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Final
 
+from rowpilot.protocol.grant import verify_grant
 from rowpilot.protocol.messages import Mode, SteerCommand, SteerStatus, SupervisorMode, ValveDirection, VehicleKind
 from rowpilot.protocol.safety import COMMAND_TIMEOUT_MAX_S, GRANT_MAX_AGE_S
 from rowpilot.protocol.steering_can import (
@@ -94,10 +96,10 @@ MANUAL_VALVE_COMMAND: Final = ValveCommand(ControllerMode.MANUAL, ValveSide.NONE
 class DenyReason(str, enum.Enum):
     """Why the bridge sends manual now (diagnostics; the first failing rule)."""
 
-    LATCHED = "latched"  # start-up, local trip or link loss: waiting for a new engagement
+    NO_KEY = "no_key"  # no grant key yet: no grant can be checked
+    LATCHED = "latched"  # start-up, a trip, a lost link or a lost grant: waiting for a new engagement
     NO_GRANT = "no_grant"  # supervisor/mode says manual, or nothing received yet
-    GRANT_STALE = "grant_stale"  # the last grant was received >= 200 ms ago
-    GRANT_EXPIRED = "grant_expired"  # now >= grant_until
+    GRANT_STALE = "grant_stale"  # no fresh signed grant for 200 ms (now latched)
     NO_COMMAND = "no_command"  # none yet, or none since the reconnect
     COMMAND_STALE = "command_stale"
     COMMAND_MANUAL = "command_manual"  # the steering service itself asks for manual
@@ -109,35 +111,45 @@ class DenyReason(str, enum.Enum):
 
 @dataclass(frozen=True)
 class Grant:
-    """An auto grant as held: ``until`` in the supervisor's clock, ``received`` in ours."""
+    """An auto grant as held, both times on the bridge's own clock: ``challenged``
+    when the bridge issued the nonce it answers, ``received`` when it arrived."""
 
     seq: int
-    until: float
+    challenged: float
     received: float
 
 
 class GrantKeeper:
-    """Holds the supervisor's auto grant and applies the 200 ms rule.
+    """Holds the supervisor's auto grant: signed, bound to a fresh challenge, latched.
 
-    ``auto_allowed(now)`` is true only when the last ``supervisor/mode`` said auto,
-    ``now < grant_until`` and ``0 <= now - received < max_age_s``. The receipt time
-    is the bridge's own clock, so the rule holds even if ``grant_until`` lies far in
-    the future or the supervisor's clock is ahead: a grant not renewed ends auto
-    within ``max_age_s``. A bridge clock ahead of the supervisor's only shortens
-    grants (fail-safe); a negative age (our clock stepped back) denies.
+    A ``supervisor/mode`` counts only with a valid signature for this vehicle
+    (protocol/grant.py); anything else is ignored and counted in :attr:`forged`
+    (it changes nothing: a forged manual cannot unlatch, a forged auto cannot
+    grant). An auto grant must answer a challenge (nonce) this bridge issued with
+    :meth:`challenge` less than ``max_age_s`` before the grant arrived (so a
+    recorded grant cannot be replayed), and auto is allowed while the held grant
+    was received less than ``max_age_s`` ago: a supervisor that dies, hangs or is
+    cut off ends auto within 200 ms, and no clock is shared with it.
 
-    Start-up is latched: auto needs a manual ``supervisor/mode`` first, so the bridge
-    never joins an engagement it did not see begin.
+    Latched: at start-up, on a trip, on a lost link and when a held grant goes
+    stale or expires, auto waits for a NEW engagement: a signed manual, or a
+    signed auto grant whose ``seq`` differs from the one that was lost.
     """
 
-    def __init__(self, max_age_s: float = GRANT_MAX_AGE_S) -> None:
+    def __init__(self, key: bytes | None, vehicle: str, nonces: Callable[[], int],
+                 max_age_s: float = GRANT_MAX_AGE_S) -> None:
         if not 0.0 < max_age_s <= GRANT_MAX_AGE_S:
             raise ValueError(f"max_age_s must be in (0, {GRANT_MAX_AGE_S}] s (the 200 ms rule)")
         self.max_age_s = max_age_s
+        self.vehicle = vehicle
+        self._key = key
+        self._nonces = nonces
+        self._challenges: dict[int, float] = {}  # nonce -> issued; pruned at max_age_s (about 10 at 50 Hz)
         self._grant: Grant | None = None
         self._latched = True
         self._tripped_seq: int | None = None
-        self.refused = 0  # auto messages refused while latched
+        self.refused = 0  # signed auto messages refused (latched, replayed, unknown challenge)
+        self.forged = 0  # messages without a valid signature
         self.trips = 0
 
     @property
@@ -149,17 +161,37 @@ class GrantKeeper:
         """True while auto waits for a new engagement."""
         return self._latched
 
+    @property
+    def has_key(self) -> bool:
+        return self._key is not None
+
+    def set_key(self, key: bytes) -> None:
+        """The grant key became available (read from its file)."""
+        self._key = key
+
+    def challenge(self, now: float) -> int:
+        """A fresh nonce for the next steer/status; the supervisor echoes it in its grants."""
+        for nonce, issued in list(self._challenges.items()):
+            if now - issued >= self.max_age_s:
+                del self._challenges[nonce]
+        nonce = self._nonces() & ((1 << 63) - 1)
+        self._challenges[nonce] = now
+        return nonce
+
     def update(self, mode: SupervisorMode, received: float) -> None:
         """One ``supervisor/mode`` message, ``received`` = its receipt time (our clock)."""
+        if self._key is None or not verify_grant(self._key, self.vehicle, mode):
+            self.forged += 1
+            return
         if mode.mode is not Mode.AUTO:
             # The supervisor has left auto: this also acknowledges a latched trip (as
             # the host's manual frame does for the ECU).
             self._grant = None
             self._latched = False
             return
-        if mode.grant_until is None:
-            self._grant = None  # "auto" without a grant is no grant
-            self.refused += 1
+        challenged = self._challenges.get(mode.nonce) if mode.nonce is not None else None
+        if challenged is None or not 0.0 <= received - challenged < self.max_age_s:
+            self.refused += 1  # a replayed or late grant: it answers no live challenge
             return
         if self._latched:
             if self._tripped_seq is None or mode.seq == self._tripped_seq:
@@ -171,7 +203,7 @@ class GrantKeeper:
             self.refused += 1
             return
         self._tripped_seq = None
-        self._grant = Grant(mode.seq, mode.grant_until, received)
+        self._grant = Grant(mode.seq, challenged, received)
 
     def trip(self) -> bool:
         """Drop the grant and latch until a new engagement. True when a grant was held."""
@@ -184,20 +216,18 @@ class GrantKeeper:
         self._tripped_seq = grant.seq
         return True
 
-    def deny_reason(self, now: float) -> DenyReason | None:
-        """None when auto is allowed at ``now``, else the first rule that fails."""
+    def check(self, now: float) -> DenyReason | None:
+        """None when auto is allowed at ``now``, else the first rule that fails. A
+        held grant that is stale or expired is dropped and latched here."""
+        if self._key is None:
+            return DenyReason.NO_KEY
         grant = self._grant
         if grant is None:
             return DenyReason.LATCHED if self._latched else DenyReason.NO_GRANT
-        age = now - grant.received
-        if not 0.0 <= age < self.max_age_s:
+        if not 0.0 <= now - grant.received < self.max_age_s:
+            self.trip()
             return DenyReason.GRANT_STALE
-        if not now < grant.until:
-            return DenyReason.GRANT_EXPIRED
         return None
-
-    def auto_allowed(self, now: float) -> bool:
-        return self.deny_reason(now) is None
 
 
 # -- the command -----------------------------------------------------------------------------
@@ -295,10 +325,14 @@ class LocalTrip:
 class SteeringGate:
     """Everything a bridge decides, fed with what it receives."""
 
-    def __init__(self, params: GateParams) -> None:
+    def __init__(self, params: GateParams, key: bytes | None, vehicle: str, nonces: Callable[[], int]) -> None:
         self.params = params
-        self.grants = GrantKeeper(params.grant_max_age_s)
+        self.grants = GrantKeeper(key, vehicle, nonces, params.grant_max_age_s)
         self.commands = CommandSelector(params.kind, params.command_timeout_s)
+
+    def challenge(self, now: float) -> int:
+        """The nonce the next steer/status carries."""
+        return self.grants.challenge(now)
 
     def on_mode(self, mode: SupervisorMode, received: float) -> None:
         self.grants.update(mode, received)
@@ -328,7 +362,7 @@ class SteeringGate:
         self.commands.require_after(now)
 
     def decide(self, now: float) -> Decision:
-        reason = self.grants.deny_reason(now) or self.commands.deny_reason(now)
+        reason = self.grants.check(now) or self.commands.deny_reason(now)
         if reason is not None:
             return Decision(auto=False, reason=reason)
         return Decision(auto=True, command=self.commands.current(now))
@@ -386,7 +420,8 @@ def override_reason(status: EcuStatus, threshold_mv: float) -> str | None:
 # -- status translation --------------------------------------------------------------------
 
 
-def steer_status_from_ecu(status: EcuStatus, received: float, alarm: str = "") -> SteerStatus:
+def steer_status_from_ecu(status: EcuStatus, received: float, alarm: str = "",
+                          nonce: int | None = None) -> SteerStatus:
     """A decoded 0x006 as ``steer/status`` (stamped with its receipt time).
 
     ECU mode FAULT reads as manual (the clutch is open) with the fault bits listed;
@@ -408,6 +443,7 @@ def steer_status_from_ecu(status: EcuStatus, received: float, alarm: str = "") -
         faults=faults,
         counter=status.counter,
         alarm=alarm,
+        nonce=nonce,
     )
 
 
@@ -430,7 +466,7 @@ def _controller_fault_names(faults: ControllerFault) -> list[str]:
 
 
 def steer_status_from_controller(status: ControllerStatus, received: float,
-                                 alarm: str = "") -> SteerStatus:
+                                 alarm: str = "", nonce: int | None = None) -> SteerStatus:
     """A tracked controller's ControllerStatus as ``steer/status``.
 
     Both 5/2 valves on at once is not a direction: reported as a fault
@@ -458,9 +494,10 @@ def steer_status_from_controller(status: ControllerStatus, received: float,
         faults=faults,
         counter=status.loop_counter,
         alarm=alarm,
+        nonce=nonce,
     )
 
 
-def link_down_status(now: float, alarm: str) -> SteerStatus:
+def link_down_status(now: float, alarm: str, nonce: int | None = None) -> SteerStatus:
     """What the bridge publishes while it cannot hear the ECU / controller."""
-    return SteerStatus(stamp=now, mode=Mode.MANUAL, link_ok=False, alarm=alarm)
+    return SteerStatus(stamp=now, mode=Mode.MANUAL, link_ok=False, alarm=alarm, nonce=nonce)

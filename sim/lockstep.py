@@ -68,6 +68,7 @@ import numpy as np
 from rowpilot.protocol import steering_serial as rs
 from rowpilot.protocol.angles import wrap_deg
 from rowpilot.protocol.errors import CanCodecError
+from rowpilot.protocol.grant import GRANT_KEY_BYTES, GrantSigner, StandInSupervisor
 from rowpilot.protocol.messages import (
     CompassAttitude,
     GgaFixQuality,
@@ -399,7 +400,12 @@ class _Rig:
     def __init__(self, settings: LockstepSettings, cfg: VehicleConfig, start: tuple[float, float, float]) -> None:
         self.settings = settings
         self.cfg = cfg
-        seeds = np.random.SeedSequence(settings.seed).spawn(5)
+        seeds = np.random.SeedSequence(settings.seed).spawn(6)
+        # The vehicle's grant key and the bridge's challenges, from the seed (deterministic runs).
+        security = np.random.default_rng(seeds[5])
+        self.grant_key = security.bytes(GRANT_KEY_BYTES)
+        self.signer = GrantSigner(self.grant_key, cfg.id)
+        self._nonce_rng = security
         self.plant_rng = np.random.default_rng(seeds[0])
         slope = settings.terrain_slope_deg
         self.terrain = (Terrain.random(np.random.default_rng(seeds[2]), slope_amplitude_deg=slope,
@@ -413,6 +419,11 @@ class _Rig:
         self.sim_settings = SimSettings(kind=cfg.kind, antenna_height_m=a.height_m, antenna_forward_m=a.forward_m,
                                         antenna_left_m=a.left_m)
         self.start = start
+
+    def gate(self, params: GateParams) -> SteeringGate:
+        """A bridge's gate with this vehicle's key, challenges from the run's seed."""
+        return SteeringGate(params, self.grant_key, self.cfg.id,
+                            lambda: int(self._nonce_rng.integers(0, 2**63 - 1)))
 
     def attitude(self, x_m: float, y_m: float, heading_deg: float) -> tuple[float, float]:
         """(roll, pitch) of the chassis; (0, 0) on flat ground."""
@@ -451,7 +462,7 @@ class _Tracked:
             TrackedControllerParams(loop_period_s=period - _LOOP_PERIOD_EPSILON_S))
         self.loop_period_s = period
         self.steering = TrackedSteering(tracked_params_from_config(rig.cfg))
-        self.gate = SteeringGate(GateParams(VehicleKind.TRACKED, rig.cfg.serial_steering.command_timeout_s))
+        self.gate = rig.gate(GateParams(VehicleKind.TRACKED, rig.cfg.serial_steering.command_timeout_s))
         self._framer = rs.SerialFramer()
         self._pending: tuple[rs.SteerSetpoint | rs.ValveCommand, float] | None = None
         self._delivered_mode: rs.ControllerMode | None = None
@@ -459,6 +470,7 @@ class _Tracked:
         self.own_compass: CompassModel | None = None
         self.valve_switches = 0  # 5/2 valve changes (wear, air): the dead band's purpose
         self.on_status: Callable[[SteerStatus, float], None] | None = None  # the supervisor's steer/status
+        self.last_status: SteerStatus | None = None
 
     # plant
     def advance(self, t_s: float) -> None:
@@ -527,8 +539,6 @@ class _Tracked:
 
     # the controller's 50 Hz status frame -> the bridge's steer/status
     def status_tick(self, now: float) -> None:
-        if self.on_status is None:
-            return
         self.advance(now)
         pneu = self.state.pneumatics
         data = self.controller.status_due(now, self.state.heading_deg, pneu.tank_mpa, pneu.pump_on,
@@ -537,7 +547,10 @@ class _Tracked:
             return
         for frame in self._framer.feed(data):
             if isinstance(frame.message, rs.ControllerStatus):
-                self.on_status(steer_status_from_controller(frame.message, now), now)
+                status = steer_status_from_controller(frame.message, now, nonce=self.gate.challenge(now))
+                self.last_status = status
+                if self.on_status is not None:
+                    self.on_status(status, now)
 
     def schedule(self, sched: _Schedule, phases: dict[str, float]) -> None:
         period = 1.0 / self.rig.cfg.steering.rate_hz
@@ -566,10 +579,11 @@ class _Wheeled:
         self.ecu = EcuSimulation(self.firmware, self.plant)
         self.steering = WheeledSteeringNode(WheeledSteering(wheeled_params_from_config(cfg)),
                                             ActuatorMonitor(monitor_params_from_config(cfg.steering)))
-        self.gate = SteeringGate(GateParams(VehicleKind.WHEELED, cfg.can.command_timeout_s))
+        self.gate = rig.gate(GateParams(VehicleKind.WHEELED, cfg.can.command_timeout_s))
         self.torque_threshold_mv = cfg.supervisor.torque_threshold_mv
         self.t_s = 0.0
         self.on_status: Callable[[SteerStatus, float], None] | None = None  # the supervisor's steer/status
+        self.last_status: SteerStatus | None = None
 
     @property
     def faults(self) -> list[str]:
@@ -607,7 +621,8 @@ class _Wheeled:
         trip = self.gate.on_ecu_status(status, self.torque_threshold_mv)
         if trip is not None and trip.grant_dropped:
             self.ecu.receive(HOST_TO_ECU_ID, can_frame_data(self.gate.decide(now)), now)
-        steer_status = steer_status_from_ecu(status, now)
+        steer_status = steer_status_from_ecu(status, now, nonce=self.gate.challenge(now))
+        self.last_status = steer_status
         self.steering.on_status(steer_status, now)
         if self.on_status is not None:
             self.on_status(steer_status, now)
@@ -627,18 +642,23 @@ class _Wheeled:
 class StandingGrant:
     """A stand-in for the supervisor where a study must steer whatever the safety
     rules say (a heading step, an acquisition from outside the safe distance): a
-    manual ``supervisor/mode`` at the start (a bridge starts latched), then an auto
-    grant renewed at every tick. Only a stimulus: no rule is evaluated."""
+    signed manual ``supervisor/mode`` at the start (a bridge starts latched), then
+    a signed auto grant answering the bridge's latest challenge at every tick.
+    Only a stimulus: no rule is evaluated."""
 
-    def __init__(self, ttl_s: float) -> None:
+    def __init__(self, ttl_s: float, signer: GrantSigner) -> None:
         self.ttl_s = ttl_s
+        self._stand_in = StandInSupervisor(signer)
         self._started = False
 
-    def mode(self, now: float) -> SupervisorMode:
+    def mode(self, now: float, status: SteerStatus | None) -> SupervisorMode:
+        """The next supervisor/mode, answering the bridge's latest ``status`` challenge."""
         if not self._started:
             self._started = True
-            return SupervisorMode(stamp=now, mode=Mode.MANUAL, reason="start", seq=0)
-        return SupervisorMode(stamp=now, mode=Mode.AUTO, reason="standing grant", grant_until=now + self.ttl_s, seq=1)
+            return self._stand_in.manual(0, now, "start")
+        if status is not None:
+            self._stand_in.saw(status)
+        return self._stand_in.auto(1, now, self.ttl_s, "standing grant")
 
 
 # -- decisions, for comparison with the real processes ----------------------------------------
@@ -743,13 +763,13 @@ class _Run:
         self.standing: StandingGrant | None = None
         if settings.supervisor:
             params = SupervisorParams.from_config(cfg)
-            self.supervisor = Supervisor(params, 0.0)
+            self.supervisor = Supervisor(params, 0.0, self.rig.signer)
             self._supervise(self.supervisor.start(0.0, LastRun.NONE), 0.0)
             for name in params.required_services:  # every process is up (health/<name> tokens)
                 self._supervise(self.supervisor.on_liveliness(name, True, 0.0), 0.0)
             self.vehicle.on_status = self._on_steer_status
         else:
-            self.standing = StandingGrant(cfg.supervisor.grant_ttl_s)
+            self.standing = StandingGrant(cfg.supervisor.grant_ttl_s, self.rig.signer)
 
     # scenario controls
     def set_gnss_quality(self, quality: int) -> None:
@@ -769,7 +789,7 @@ class _Run:
     def supervisor_tick(self, now: float) -> None:
         self.operator.on_tick(self, now)
         if self.standing is not None:
-            self.vehicle.gate.on_mode(self.standing.mode(now), now)
+            self.vehicle.gate.on_mode(self.standing.mode(now, self.vehicle.last_status), now)
             return
         sup = self.supervisor
         assert sup is not None
@@ -807,7 +827,7 @@ class _Run:
             self._supervise(sup.on_fix(fix, now), now)
             self._supervise(sup.on_heading(heading, now), now)
         self.node.on_heading(heading, now)
-        out = self.node.on_fix(fix, now)
+        out = self.node.on_fix(fix, now, now)
         if out.steer_request is not None:
             self.vehicle.on_request(out.steer_request, now)
         if out.events:
@@ -1025,8 +1045,9 @@ def tracked_heading_step(step_deg: float = 10.0, speed_kmh: float = 2.0, seed: i
     sched.every(0.1, latency_s, 20, request)
     if host_pid:
         sched.every(0.05, phases["compass"], 30, compass)
-        grant = StandingGrant(cfg.supervisor.grant_ttl_s)  # a step test steers whatever the rules say
-        sched.every(1.0 / SUPERVISOR_TICK_HZ, 0.0, 35, lambda now: vehicle.gate.on_mode(grant.mode(now), now))
+        grant = StandingGrant(cfg.supervisor.grant_ttl_s, rig.signer)  # a step test steers whatever the rules say
+        sched.every(1.0 / SUPERVISOR_TICK_HZ, 0.0, 35,
+                    lambda now: vehicle.gate.on_mode(grant.mode(now, vehicle.last_status), now))
         vehicle.schedule(sched, phases)
     else:
         sched.every(vehicle.loop_period_s, phases["controller"], 60, vehicle.controller_tick)

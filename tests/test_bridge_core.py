@@ -3,11 +3,14 @@ frame building, status translation, error frames, the transmit schedule."""
 
 import math
 
+import msgspec
+
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rowpilot.bridge.core import Backoff, BusCondition, HeldAlarm, PeriodMeter, classify_error_frame, echo_lag
+from rowpilot.protocol.grant import GrantSigner
 from rowpilot.protocol.safety import GRANT_MAX_AGE_S
 from rowpilot.protocol.steering_gate import (
     MANUAL_HOST_COMMAND,
@@ -49,102 +52,181 @@ from rowpilot.protocol.steering_serial import (
 T0 = 1_700_000_000.0
 
 
-def auto(seq: int = 1, until: float = T0 + 0.2) -> SupervisorMode:
-    return SupervisorMode(stamp=T0, mode=Mode.AUTO, grant_until=until, seq=seq)
+KEY = bytes(range(32))
+VEHICLE = "t1"
+SIGNER = GrantSigner(KEY, VEHICLE)
+
+
+class _Nonces:
+    """Deterministic challenges: 1, 2, 3, ..."""
+
+    def __init__(self) -> None:
+        self.n = 0
+
+    def __call__(self) -> int:
+        self.n += 1
+        return self.n
+
+
+def auto(seq: int = 1, nonce: int | None = None, until: float = T0 + 0.2) -> SupervisorMode:
+    return SIGNER.sign(SupervisorMode(stamp=T0, mode=Mode.AUTO, grant_until=until, seq=seq, nonce=nonce))
 
 
 def manual(seq: int = 0) -> SupervisorMode:
-    return SupervisorMode(stamp=T0, mode=Mode.MANUAL, seq=seq)
+    return SIGNER.sign(SupervisorMode(stamp=T0, mode=Mode.MANUAL, seq=seq))
 
 
 def wheeled(angle: float = 5.0, rate: float | None = 0.3, mode: Mode = Mode.AUTO) -> SteerCommand:
     return SteerCommand(stamp=T0, kind=VehicleKind.WHEELED, mode=mode, target_angle_deg=angle, rate_radps=rate)
 
 
-def engaged_keeper(seq: int = 1, received: float = T0, until: float = T0 + 0.2) -> GrantKeeper:
-    keeper = GrantKeeper()
+def keeper_() -> GrantKeeper:
+    return GrantKeeper(KEY, VEHICLE, _Nonces())
+
+
+def engaged_keeper(seq: int = 1, received: float = T0) -> GrantKeeper:
+    keeper = keeper_()
     keeper.update(manual(seq - 1), received - 0.02)
-    keeper.update(auto(seq, until), received)
+    keeper.update(auto(seq, keeper.challenge(received - 0.01)), received)
     return keeper
 
 
 # -- the grant ------------------------------------------------------------------------------
 
 
-def test_auto_only_with_a_fresh_unexpired_grant():
-    keeper = engaged_keeper(until=T0 + 0.15)
-    assert keeper.auto_allowed(T0)
-    assert keeper.auto_allowed(T0 + 0.149)
-    assert keeper.deny_reason(T0 + 0.15) is DenyReason.GRANT_EXPIRED
+def test_auto_only_under_a_signed_grant_answering_a_live_challenge():
+    keeper = engaged_keeper()
+    assert keeper.check(T0) is None
+    assert keeper.check(T0 + 0.199) is None
+    assert keeper.check(T0 + 0.2) is DenyReason.GRANT_STALE
+    assert keeper.latched  # a lost grant latches
+    # A grant for a challenge issued 200 ms before it arrived is refused.
+    late = keeper_()
+    late.update(manual(0), T0)
+    nonce = late.challenge(T0)
+    late.update(auto(1, nonce), T0 + 0.2)
+    assert late.check(T0 + 0.2) is DenyReason.NO_GRANT and late.refused == 1
 
 
-def test_200_ms_rule_holds_when_grant_until_is_far_in_the_future():
-    # A supervisor clock hours ahead (or a buggy grant_until) cannot stretch auto:
-    # the receipt time in the bridge's own clock bounds it.
-    keeper = engaged_keeper(until=T0 + 3600.0)
-    assert keeper.auto_allowed(T0 + 0.199)
-    assert keeper.deny_reason(T0 + GRANT_MAX_AGE_S + 1e-4) is DenyReason.GRANT_STALE
-    assert not keeper.auto_allowed(T0 + 10.0)
+def test_a_grant_not_renewed_goes_stale_and_latches():
+    keeper = engaged_keeper(seq=3)
+    keeper.update(auto(3, keeper.challenge(T0 + 0.1)), T0 + 0.1)  # renewed on a fresh challenge
+    assert keeper.check(T0 + 0.29) is None
+    assert keeper.check(T0 + 0.3) is DenyReason.GRANT_STALE
+    # The same engagement resumes nothing: only a new one (a new seq) does.
+    keeper.update(auto(3, keeper.challenge(T0 + 0.31)), T0 + 0.31)
+    assert keeper.check(T0 + 0.32) is DenyReason.LATCHED
+    keeper.update(auto(5, keeper.challenge(T0 + 0.33)), T0 + 0.33)
+    assert keeper.check(T0 + 0.34) is None
 
 
-def test_bridge_clock_ahead_of_the_supervisor_only_shortens_grants():
-    keeper = engaged_keeper(received=T0 + 5.0, until=T0 + 0.2)  # our clock 5 s ahead
-    assert not keeper.auto_allowed(T0 + 5.0)
+def test_forged_grants_change_nothing():
+    """No key, another vehicle's key, a tag for other fields: ignored and counted,
+    whatever they say: a forged manual does not end auto nor unlatch, a forged auto
+    grants nothing."""
+    keeper = engaged_keeper(seq=2)
+    nonce = keeper.challenge(T0 + 0.01)
+    other = GrantSigner(bytes(32), VEHICLE)
+    forged = [
+        SupervisorMode(stamp=T0, mode=Mode.MANUAL, seq=9),  # unsigned
+        other.sign(SupervisorMode(stamp=T0, mode=Mode.MANUAL, seq=9)),  # wrong key
+        GrantSigner(KEY, "another-vehicle").sign(SupervisorMode(stamp=T0, mode=Mode.MANUAL, seq=9)),
+        msgspec.structs.replace(auto(7, nonce), seq=8),  # tag over other fields
+        msgspec.structs.replace(auto(7, nonce), sig="0" * 32),
+    ]
+    for msg in forged:
+        keeper.update(msg, T0 + 0.02)
+    assert keeper.forged == len(forged) and keeper.check(T0 + 0.03) is None and keeper.grant.seq == 2
+    latched = keeper_()
+    latched.update(other.sign(SupervisorMode(stamp=T0, mode=Mode.MANUAL, seq=1)), T0)
+    latched.update(SIGNER.sign(SupervisorMode(stamp=T0, mode=Mode.AUTO, seq=2, nonce=latched.challenge(T0))), T0)
+    assert latched.check(T0) is DenyReason.LATCHED  # the forged manual did not unlatch it
+
+
+def test_a_replayed_grant_answers_no_live_challenge():
+    keeper = engaged_keeper(seq=1)
+    recorded = auto(1, keeper.challenge(T0 + 0.05))
+    keeper.update(recorded, T0 + 0.06)
+    assert keeper.check(T0 + 0.07) is None
+    keeper.update(manual(2), T0 + 0.1)  # the supervisor leaves auto
+    # Later, the recording is replayed: the seq is new to the latch, the challenge long gone.
+    keeper.update(msgspec.structs.replace(recorded), T0 + 5.0)
+    keeper.update(auto(3, 1), T0 + 5.0)  # an old nonce, signed: still not a live challenge
+    assert keeper.check(T0 + 5.01) is DenyReason.NO_GRANT and keeper.refused == 2
+
+
+def test_no_key_no_grant():
+    keeper = GrantKeeper(None, VEHICLE, _Nonces())
+    keeper.update(manual(0), T0)
+    keeper.update(auto(1, keeper.challenge(T0)), T0)
+    assert keeper.check(T0) is DenyReason.NO_KEY and keeper.forged == 2
+    keeper.set_key(KEY)
+    keeper.update(manual(0), T0 + 0.01)
+    keeper.update(auto(1, keeper.challenge(T0 + 0.01)), T0 + 0.01)
+    assert keeper.check(T0 + 0.02) is None
 
 
 def test_our_clock_stepping_back_denies():
-    keeper = engaged_keeper(received=T0, until=T0 + 100.0)
-    assert keeper.deny_reason(T0 - 0.01) is DenyReason.GRANT_STALE
+    keeper = engaged_keeper(received=T0)
+    assert keeper.check(T0 - 0.01) is DenyReason.GRANT_STALE
 
 
 def test_start_up_is_latched_until_a_manual_is_seen():
-    keeper = GrantKeeper()
-    keeper.update(auto(seq=7, until=T0 + 0.2), T0)
-    assert keeper.deny_reason(T0) is DenyReason.LATCHED and keeper.refused == 1
+    keeper = keeper_()
+    keeper.update(auto(seq=7, nonce=keeper.challenge(T0)), T0)
+    assert keeper.check(T0) is DenyReason.LATCHED and keeper.refused == 1
     keeper.update(manual(8), T0 + 0.02)
-    assert keeper.deny_reason(T0 + 0.02) is DenyReason.NO_GRANT
-    keeper.update(auto(seq=9, until=T0 + 0.24), T0 + 0.04)
-    assert keeper.auto_allowed(T0 + 0.05)
+    assert keeper.check(T0 + 0.02) is DenyReason.NO_GRANT
+    keeper.update(auto(seq=9, nonce=keeper.challenge(T0 + 0.03)), T0 + 0.04)
+    assert keeper.check(T0 + 0.05) is None
 
 
-def test_auto_without_grant_until_is_no_grant():
+def test_auto_without_a_challenge_is_no_grant():
     keeper = engaged_keeper()
-    keeper.update(SupervisorMode(stamp=T0, mode=Mode.AUTO, grant_until=None, seq=1), T0 + 0.01)
-    assert keeper.deny_reason(T0 + 0.01) is DenyReason.NO_GRANT
+    keeper.update(manual(2), T0 + 0.005)
+    keeper.update(auto(3, None), T0 + 0.01)
+    assert keeper.check(T0 + 0.01) is DenyReason.NO_GRANT
 
 
 def test_manual_message_ends_auto_at_once():
     keeper = engaged_keeper()
     keeper.update(manual(2), T0 + 0.01)
-    assert keeper.deny_reason(T0 + 0.01) is DenyReason.NO_GRANT
+    assert keeper.check(T0 + 0.01) is DenyReason.NO_GRANT
 
 
 def test_trip_latches_until_a_new_engagement():
     keeper = engaged_keeper(seq=4)
     assert keeper.trip() and keeper.trips == 1
-    assert keeper.deny_reason(T0 + 0.01) is DenyReason.LATCHED
+    assert keeper.check(T0 + 0.01) is DenyReason.LATCHED
     # The supervisor keeps granting the same engagement (it has not seen the trip yet).
-    keeper.update(auto(seq=4, until=T0 + 0.3), T0 + 0.02)
-    assert not keeper.auto_allowed(T0 + 0.03)
+    keeper.update(auto(seq=4, nonce=keeper.challenge(T0 + 0.02)), T0 + 0.02)
+    assert keeper.check(T0 + 0.03) is not None
     assert not keeper.trip()  # nothing more to drop
     # A new engagement (the supervisor's seq counts mode changes) is accepted.
-    keeper.update(auto(seq=6, until=T0 + 0.4), T0 + 0.05)
-    assert keeper.auto_allowed(T0 + 0.06)
+    keeper.update(auto(seq=6, nonce=keeper.challenge(T0 + 0.04)), T0 + 0.05)
+    assert keeper.check(T0 + 0.06) is None
 
 
 def test_after_a_trip_a_manual_then_auto_reengages_but_late_copies_do_not():
     keeper = engaged_keeper(seq=4)
     keeper.trip()
     keeper.update(manual(5), T0 + 0.02)
-    keeper.update(auto(seq=4, until=T0 + 0.3), T0 + 0.03)  # a late copy of the tripped grant
-    assert not keeper.auto_allowed(T0 + 0.03)
-    keeper.update(auto(seq=6, until=T0 + 0.3), T0 + 0.04)
-    assert keeper.auto_allowed(T0 + 0.05)
+    keeper.update(auto(seq=4, nonce=keeper.challenge(T0 + 0.02)), T0 + 0.03)  # a late copy of the tripped grant
+    assert keeper.check(T0 + 0.03) is not None
+    keeper.update(auto(seq=6, nonce=keeper.challenge(T0 + 0.035)), T0 + 0.04)
+    assert keeper.check(T0 + 0.05) is None
 
 
 def test_grant_max_age_cannot_exceed_200_ms():
     with pytest.raises(ValueError):
-        GrantKeeper(max_age_s=0.25)
+        GrantKeeper(KEY, VEHICLE, _Nonces(), max_age_s=0.25)
+
+
+def test_challenges_are_forgotten_after_the_grant_age():
+    keeper = keeper_()
+    for i in range(200):
+        keeper.challenge(T0 + i * 0.02)
+    assert len(keeper._challenges) <= round(GRANT_MAX_AGE_S / 0.02) + 1  # noqa: SLF001 - bounded state
 
 
 # -- the command -----------------------------------------------------------------------------
@@ -186,7 +268,9 @@ def test_command_problem_rules():
 # -- the gate: no auto frame without a valid grant, whatever happens ---------------------------------
 
 EVENT = st.one_of(
-    st.tuples(st.just("mode"), st.booleans(), st.integers(0, 3), st.floats(-0.5, 5.0), st.floats(0.0, 0.5)),
+    st.tuples(st.just("mode"), st.booleans(), st.integers(0, 3), st.integers(0, 3), st.booleans(),
+              st.floats(0.0, 0.5)),
+    st.tuples(st.just("status"), st.floats(0.0, 0.1)),
     st.tuples(st.just("command"), st.booleans(), st.floats(-45.0, 45.0), st.floats(0.0, 0.3)),
     st.tuples(st.just("trip"), st.floats(0.0, 0.3)),
     st.tuples(st.just("lost"), st.floats(0.0, 0.3)),
@@ -198,22 +282,30 @@ EVENT = st.one_of(
 @settings(max_examples=300, deadline=None)
 @given(st.lists(EVENT, min_size=1, max_size=40))
 def test_no_auto_decision_without_a_valid_grant(events):
-    """Oracle: auto => the latest supervisor/mode was auto, received < 200 ms ago,
-    unexpired, no trip / link event since, and a fresh auto command."""
-    gate = SteeringGate(GateParams(kind=VehicleKind.WHEELED, command_timeout_s=0.1))
+    """Oracle: auto => the latest validly signed supervisor/mode was auto, received
+    < 200 ms ago, answering a challenge issued < 200 ms ago, no trip / link event
+    since, and a fresh auto command. Forged (unsigned) modes are thrown in too."""
+    gate = SteeringGate(GateParams(kind=VehicleKind.WHEELED, command_timeout_s=0.1), KEY, VEHICLE, _Nonces())
     now = T0
-    last_mode = None  # (msg, received)
+    challenges: list[tuple[int, float]] = []
+    last_mode = None  # (msg, received, challenge issued)
     last_command = None
     last_break = -math.inf  # last trip / link event
-    auto_frames = 0
     for event in events:
         kind = event[0]
         if kind == "mode":
-            _, is_auto, seq, until_offset, dt = event
+            _, is_auto, seq, back, signed, dt = event
             now += dt
-            msg = auto(seq, now + until_offset) if is_auto else manual(seq)
+            nonce, issued = challenges[-1 - back] if len(challenges) > back else (None, None)
+            msg = auto(seq, nonce) if is_auto else manual(seq)
+            if not signed:
+                msg = msgspec.structs.replace(msg, sig="")
             gate.on_mode(msg, now)
-            last_mode = (msg, now)
+            if signed:
+                last_mode = (msg, now, issued)
+        elif kind == "status":
+            now += event[1]
+            challenges.append((gate.challenge(now), now))
         elif kind == "command":
             _, is_auto, angle, dt = event
             now += dt
@@ -231,9 +323,9 @@ def test_no_auto_decision_without_a_valid_grant(events):
             if data[0] != EcuMode.AUTO:
                 assert not decision.auto
                 continue
-            auto_frames += 1
-            msg, received = last_mode
-            assert msg.mode is Mode.AUTO and 0.0 <= at - received < GRANT_MAX_AGE_S and at < msg.grant_until
+            msg, received, issued = last_mode
+            assert msg.mode is Mode.AUTO and 0.0 <= at - received < GRANT_MAX_AGE_S
+            assert issued is not None and 0.0 <= received - issued < GRANT_MAX_AGE_S
             assert received > last_break
             cmd, cmd_received = last_command
             assert cmd.mode is Mode.AUTO and 0.0 <= at - cmd_received < 0.1 and cmd_received >= last_break
@@ -241,17 +333,17 @@ def test_no_auto_decision_without_a_valid_grant(events):
 
 
 def test_gate_reconnect_needs_new_engagement_and_new_command():
-    gate = SteeringGate(GateParams(kind=VehicleKind.WHEELED))
+    gate = SteeringGate(GateParams(kind=VehicleKind.WHEELED), KEY, VEHICLE, _Nonces())
     gate.on_mode(manual(0), T0 - 0.05)
-    gate.on_mode(auto(1, T0 + 0.2), T0)
+    gate.on_mode(auto(1, gate.challenge(T0)), T0)
     gate.on_command(wheeled(), T0)
     assert gate.decide(T0 + 0.01).auto
     gate.link_lost()
     gate.link_restored(T0 + 0.05)
-    gate.on_mode(auto(1, T0 + 0.3), T0 + 0.06)  # same engagement: refused
+    gate.on_mode(auto(1, gate.challenge(T0 + 0.06)), T0 + 0.06)  # same engagement: refused
     gate.on_command(wheeled(), T0 + 0.06)
     assert gate.decide(T0 + 0.07).reason is DenyReason.LATCHED
-    gate.on_mode(auto(3, T0 + 0.3), T0 + 0.08)
+    gate.on_mode(auto(3, gate.challenge(T0 + 0.08)), T0 + 0.08)
     assert gate.decide(T0 + 0.09).auto
 
 

@@ -13,8 +13,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import functools
 import os
 import signal
+import tempfile
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -43,10 +45,12 @@ from rowpilot.protocol.steering_can import (
 from rowpilot.services.runtime.bus import FakeBus, ZenohBus
 from rowpilot.services.runtime.config import VehicleConfig, ZenohSettings, default_vehicle_config, replace_section
 from rowpilot.services.runtime.errors import ConfigError
+from rowpilot.services.runtime.grant_key import load_or_create_grant_key
 from rowpilot.services.runtime.service import serve
 from rowpilot.sim.ecu import EcuFirmware, EcuOutputs, EcuParams, EcuSensors, hall_voltage_for_angle
 from rowpilot.sim.ecu_runner import EcuSimulation
 from rowpilot.sim.slcan_adapter import SlcanPtyAdapter
+from tests.support.grants import TestGrants
 
 VEHICLE = "cantest"
 KEYS = KeySpace(VEHICLE)
@@ -99,7 +103,8 @@ class GrantLedger:
 def bridge_config(channel: str, **can_changes) -> VehicleConfig:
     cfg = default_vehicle_config(VEHICLE, m.VehicleKind.WHEELED)
     c = replace_section(cfg.can, interface="virtual", channel=channel, reconnect_initial_s=0.02, **can_changes)
-    return replace_section(cfg, can=c)
+    key_file = Path(tempfile.mkdtemp(prefix="rowpilot-test-key-")) / "grant.key"
+    return replace_section(cfg, can=c, security=replace_section(cfg.security, grant_key_file=str(key_file)))
 
 
 class VirtualRig:
@@ -108,6 +113,7 @@ class VirtualRig:
     def __init__(self, cfg: VehicleConfig) -> None:
         self.cfg = cfg
         self.fake = FakeBus()
+        self.grants = TestGrants(Path(cfg.security.grant_key_file), cfg.id)
         self.ledger = GrantLedger()
         self.modes = self.fake.publisher(KEYS.key(Signal.SUPERVISOR_MODE))
         self.commands = self.fake.publisher(KEYS.key(Signal.STEER_COMMAND))
@@ -115,7 +121,9 @@ class VirtualRig:
         self.reader = can.AsyncBufferedReader()
         self.notifier = can.Notifier(self.ecu, [self.reader], timeout=0.02, loop=asyncio.get_running_loop())
         self.stop = asyncio.Event()
-        self.task = asyncio.create_task(serve("bridge-can", cfg, can_bridge.main, bus=self.fake, stop=self.stop))
+        key = load_or_create_grant_key(cfg.security.grant_key_file)
+        self.task = asyncio.create_task(serve("bridge-can", cfg, functools.partial(can_bridge.main, key=key),
+                                              bus=self.fake, stop=self.stop))
 
     async def frame(self, timeout_s: float = 2.0) -> can.Message:
         while True:
@@ -125,13 +133,20 @@ class VirtualRig:
                 self.ledger.check(bytes(msg.data), msg.timestamp)
                 return msg
 
+    def _latest_challenge(self) -> None:
+        key = KEYS.key(Signal.STEER_STATUS)
+        for k, payload in reversed(self.fake.published):
+            if k == key:
+                self.grants.saw_payload(payload)
+                return
+
     def grant(self, seq: int, ttl_s: float = 0.2) -> None:
-        now = time.time()
-        self.modes.send(m.SupervisorMode(stamp=now, mode=m.Mode.AUTO, grant_until=now + ttl_s, seq=seq))
+        self._latest_challenge()
+        self.modes.send(self.grants.auto(seq, ttl_s))
         self.ledger.granted()
 
     def manual(self, seq: int) -> None:
-        self.modes.send(m.SupervisorMode(stamp=time.time(), mode=m.Mode.MANUAL, seq=seq))
+        self.modes.send(self.grants.manual(seq))
 
     def command(self, angle_deg: float = TARGET_DEG, mode: m.Mode = m.Mode.AUTO) -> None:
         self.commands.send(m.SteerCommand(stamp=time.time(), kind=m.VehicleKind.WHEELED, mode=mode,
@@ -458,21 +473,24 @@ class ProcessRig:
     not on arrival at the adapter: a stalled test process reads a backlog late.
     """
 
-    def __init__(self, side: AdapterSide, bus: ZenohBus) -> None:
+    def __init__(self, side: AdapterSide, bus: ZenohBus, key_file: Path) -> None:
         self.side = side
         self.bus = bus
         self.grants: list[float] = []  # time.time() of every grant published
+        self.signer = TestGrants(key_file, VEHICLE)
         self.modes = bus.publisher(KEYS.key(Signal.SUPERVISOR_MODE))
         self.commands = bus.publisher(KEYS.key(Signal.STEER_COMMAND))
         self.status = bus.subscribe(KEYS.key(Signal.STEER_STATUS), maxsize=256)
+        self.challenges = bus.subscribe(KEYS.key(Signal.STEER_STATUS), maxsize=4)  # the newest only
 
     def grant(self, seq: int) -> None:
-        now = time.time()
-        self.modes.send(m.SupervisorMode(stamp=now, mode=m.Mode.AUTO, grant_until=now + 0.2, seq=seq))
-        self.grants.append(now)
+        while (sample := self.challenges.get_nowait()) is not None:
+            self.signer.saw_payload(sample.payload)
+        self.modes.send(self.signer.auto(seq))
+        self.grants.append(time.time())
 
     def manual(self, seq: int) -> None:
-        self.modes.send(m.SupervisorMode(stamp=time.time(), mode=m.Mode.MANUAL, seq=seq))
+        self.modes.send(self.signer.manual(seq))
 
     def command(self) -> None:
         self.commands.send(m.SteerCommand(stamp=time.time(), kind=m.VehicleKind.WHEELED, mode=m.Mode.AUTO,
@@ -520,11 +538,11 @@ async def test_bridge_process_end_to_end(tmp_path, router_endpoint, processes):
     side.plug()
     ecu_task = asyncio.create_task(side.ecu.run(side.transmit))
     bus = await ZenohBus.connect(ZenohSettings(connect=(router_endpoint,)))
-    rig = ProcessRig(side, bus)
+    rig = ProcessRig(side, bus, tmp_path / "rowpilot-grant.key")  # the bridge's default, in its cwd
     can_log = tmp_path / "can.log"
     proc = processes.rowpilot(
         "bridge-can", "--vehicle", VEHICLE, "--connect", router_endpoint, "--log-level", "WARNING",
-        "--can-interface", "slcan", "--can-channel", str(side.link), "--can-log", str(can_log))
+        "--can-interface", "slcan", "--can-channel", str(side.link), "--can-log", str(can_log), cwd=tmp_path)
     try:
         # 1. Grant present -> auto frames with the commanded set-point; the ECU engages.
         seq = await rig.engage(seq=1)

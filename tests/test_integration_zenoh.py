@@ -103,7 +103,7 @@ async def _liveliness_timeline(endpoint, processes, stop_signal):
         sample = await asyncio.wait_for(diag.get(), 10.0)
         report = m.decode(sample.payload, m.Diagnostics)
         assert report.service == "probe" and report.uptime_s > 0
-        sent = time.time()
+        sent = time.monotonic()  # the receipt stamp's clock
         proc.send_signal(stop_signal)
         gone = await asyncio.wait_for(changes.get(), 15.0)
         assert (gone.key, gone.alive) == (KEYS.health("probe"), False)

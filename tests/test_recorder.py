@@ -233,7 +233,7 @@ async def test_replay_keeps_the_original_timing_scaled(tmp_path):
     bus = FakeBus()
     inbox = bus.subscribe("rowpilot/**", maxsize=100)
     opts = replay_mod.ReplayOptions(path=path, speed=0.4)  # 200 ms / 0.4 = 500 ms
-    began = time.time()
+    began = time.monotonic()
     code = await serve("replay", default_vehicle_config("unit"), functools.partial(replay_mod.replay, opts),
                        bus=bus, stop=asyncio.Event())
     assert code == 0
@@ -396,12 +396,12 @@ async def test_sigkill_loses_at_most_the_last_second(router_endpoint, processes,
         processes.start([sys.executable, str(PROBE), "--vehicle", keys.vehicle, "--connect", router_endpoint,
                          "--log-level", "WARNING"])
         await asyncio.wait_for(diag.get(), 20.0)  # the recorder is subscribed from here on
-        ready_at = time.time()
+        ready_at = time.monotonic()
         seen = [await asyncio.wait_for(beats.get(), 20.0)]
         while seen[-1].received - ready_at < 1.6:
             seen.append(await asyncio.wait_for(beats.get(), 5.0))
         recorder.send_signal(signal.SIGKILL)
-        killed_at = time.time()
+        killed_at = time.monotonic()
         assert await asyncio.to_thread(recorder.wait, 10) == -signal.SIGKILL
         seen += [s for s in (beats.get_nowait() for _ in range(len(beats))) if s.received <= killed_at]
     finally:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import contextlib
 import dataclasses
 import os
@@ -30,10 +31,12 @@ from rowpilot.protocol.steering_serial import (
     encode_frame,
 )
 from rowpilot.services.runtime.bus import FakeBus, ZenohBus
+from rowpilot.services.runtime.grant_key import load_or_create_grant_key
 from rowpilot.services.runtime.config import VehicleConfig, ZenohSettings, default_vehicle_config, replace_section
 from rowpilot.services.runtime.errors import ConfigError
 from rowpilot.services.runtime.service import serve
 from support.pty_device import PtyDevice
+from tests.support.grants import TestGrants
 
 VEHICLE = "serialtest"
 KEYS = KeySpace(VEHICLE)
@@ -95,13 +98,16 @@ class StandInController:
 class Rig:
     def __init__(self, cfg: VehicleConfig, controller: StandInController) -> None:
         self.fake = FakeBus()
+        self.grants = TestGrants(Path(cfg.security.grant_key_file), cfg.id)
         self.controller = controller
         self.modes = self.fake.publisher(KEYS.key(Signal.SUPERVISOR_MODE))
         self.commands = self.fake.publisher(KEYS.key(Signal.STEER_COMMAND))
         self.status_inbox = self.fake.subscribe(KEYS.key(Signal.STEER_STATUS), maxsize=1024)
         self.last_grant_at = -1.0
         self.stop = asyncio.Event()
-        self.task = asyncio.create_task(serve("bridge-serial", cfg, serial_bridge.main, bus=self.fake, stop=self.stop))
+        key = load_or_create_grant_key(cfg.security.grant_key_file)
+        self.task = asyncio.create_task(serve("bridge-serial", cfg, functools.partial(serial_bridge.main, key=key),
+                                              bus=self.fake, stop=self.stop))
 
     async def frame(self, timeout_s: float = 2.0) -> tuple[float, Frame]:
         at, frame = await asyncio.wait_for(self.controller.frames.get(), timeout_s)
@@ -111,12 +117,15 @@ class Rig:
         return at, frame
 
     def grant(self, seq: int, ttl_s: float = 0.2) -> None:
-        now = time.time()
-        self.modes.send(m.SupervisorMode(stamp=now, mode=m.Mode.AUTO, grant_until=now + ttl_s, seq=seq))
-        self.last_grant_at = now
+        key = KEYS.key(Signal.STEER_STATUS)
+        latest = next((p for k, p in reversed(self.fake.published) if k == key), None)
+        if latest is not None:
+            self.grants.saw_payload(latest)  # answer the bridge's latest challenge
+        self.modes.send(self.grants.auto(seq, ttl_s))
+        self.last_grant_at = time.time()
 
     def manual(self, seq: int) -> None:
-        self.modes.send(m.SupervisorMode(stamp=time.time(), mode=m.Mode.MANUAL, seq=seq))
+        self.modes.send(self.grants.manual(seq))
 
     def valve(self, direction=m.ValveDirection.LEFT, flow_pct: float = 45.5) -> None:
         self.commands.send(m.SteerCommand(stamp=time.time(), kind=m.VehicleKind.TRACKED, mode=m.Mode.AUTO,
@@ -151,7 +160,8 @@ class Rig:
 def bridge_config(port: Path) -> VehicleConfig:
     cfg = default_vehicle_config(VEHICLE, m.VehicleKind.TRACKED)
     s = replace_section(cfg.serial_steering, port=str(port), reconnect_initial_s=0.02, reconnect_max_s=0.05)
-    return replace_section(cfg, serial_steering=s)
+    key_file = port.parent / "grant.key"
+    return replace_section(cfg, serial_steering=s, security=replace_section(cfg.security, grant_key_file=str(key_file)))
 
 
 @contextlib.asynccontextmanager
@@ -268,8 +278,10 @@ async def test_bridge_serial_process(tmp_path, router_endpoint, processes):
     modes = bus.publisher(KEYS.key(Signal.SUPERVISOR_MODE))
     commands = bus.publisher(KEYS.key(Signal.STEER_COMMAND))
     status = bus.subscribe(KEYS.key(Signal.STEER_STATUS), maxsize=256)
+    challenges = bus.subscribe(KEYS.key(Signal.STEER_STATUS), maxsize=4)
+    grants = TestGrants(tmp_path / "rowpilot-grant.key", VEHICLE)  # the bridge's default file, in its cwd
     proc = processes.rowpilot("bridge-serial", "--vehicle", VEHICLE, "--connect", router_endpoint,
-                              "--log-level", "WARNING", "--port", str(controller.dev.link))
+                              "--log-level", "WARNING", "--port", str(controller.dev.link), cwd=tmp_path)
     last_grant = -1.0
 
     async def frame() -> Frame:
@@ -282,11 +294,13 @@ async def test_bridge_serial_process(tmp_path, router_endpoint, processes):
         seq, engaged = 1, False
         for _ in range(20):
             for _ in range(5):
-                modes.send(m.SupervisorMode(stamp=time.time(), mode=m.Mode.MANUAL, seq=seq - 1))
+                modes.send(grants.manual(seq - 1))
                 await frame()
             for _ in range(10):
                 now = time.time()
-                modes.send(m.SupervisorMode(stamp=now, mode=m.Mode.AUTO, grant_until=now + 0.2, seq=seq))
+                while (sample := challenges.get_nowait()) is not None:
+                    grants.saw_payload(sample.payload)
+                modes.send(grants.auto(seq))
                 last_grant = now
                 commands.send(m.SteerCommand(stamp=now, kind=m.VehicleKind.TRACKED, mode=m.Mode.AUTO,
                                              valve_direction=m.ValveDirection.LEFT, valve_flow_pct=45.5))

@@ -61,7 +61,7 @@ async def _hop_latency(a: ZenohBus, b: ZenohBus, n: int) -> list[float]:
     pub = a.publisher(key)
     # wait until the route exists
     while True:
-        pub.put(m.encode(m.SupervisorMode(stamp=time.time(), mode=m.Mode.MANUAL)))
+        pub.put(m.encode(m.SupervisorMode(stamp=time.monotonic(), mode=m.Mode.MANUAL)))
         try:
             await asyncio.wait_for(inbox.get(), 0.1)
             break
@@ -69,7 +69,8 @@ async def _hop_latency(a: ZenohBus, b: ZenohBus, n: int) -> list[float]:
             continue
     out = []
     for _ in range(n):
-        sent = time.time()
+        # Both ends on this machine's monotonic clock (the receipt stamp's clock).
+        sent = time.monotonic()
         pub.put(m.encode(m.SupervisorMode(stamp=sent, mode=m.Mode.MANUAL)))
         sample = await asyncio.wait_for(inbox.get(), 2.0)
         out.append((sample.received - m.decode(sample.payload, m.SupervisorMode).stamp) * 1000.0)
@@ -89,7 +90,7 @@ async def _liveliness_loss(bus: ZenohBus, endpoint: str, kills: int) -> list[flo
                 change = await asyncio.wait_for(changes.get(), 30)
                 if change.alive:
                     break
-            sent = time.time()
+            sent = time.monotonic()
             proc.send_signal(signal.SIGKILL)
             while True:
                 change = await asyncio.wait_for(changes.get(), 30)

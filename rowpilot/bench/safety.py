@@ -71,6 +71,7 @@ from rowpilot.protocol.messages import Mode, VehicleKind
 from rowpilot.services.runtime.stats import summary
 from rowpilot.demo.scenario import DemoScenario, vehicle_toml
 from rowpilot.services.navigator.mission import save_mission
+from rowpilot.services.runtime.clock import to_wall
 from rowpilot.services.runtime.bus import Overflow, Publisher, ZenohBus
 from rowpilot.services.runtime.config import SupervisorConfig, ZenohMode, ZenohSettings
 from rowpilot.services.runtime.zenoh_session import open_session
@@ -374,7 +375,7 @@ class ModeWatch:
             previous = self.latest
             self.latest = msg
             if previous is None or previous.seq != msg.seq or previous.mode is not msg.mode:
-                self.changes.append((sample.received, msg))
+                self.changes.append((to_wall(sample.received), msg))  # the tap's clock: wall
                 self._changed.notify()
 
     async def manual_after(self, t: float, timeout_s: float) -> tuple[float, m.SupervisorMode]:
@@ -548,7 +549,7 @@ class VehicleRig:
         async for sample in self.bus.subscribe(self.keys.diagnostics_all(), maxsize=256):
             with contextlib.suppress(MessageDecodeError):
                 diag = m.decode(sample.payload, m.Diagnostics, sample.key)
-                self.diagnostics[diag.service] = (sample.received, diag)
+                self.diagnostics[diag.service] = (to_wall(sample.received), diag)
                 self._diag_changes.notify()
 
     async def diagnostics_after(self, service: str, t: float, timeout_s: float = 5.0) -> m.Diagnostics:

@@ -110,7 +110,7 @@ async def run(args: argparse.Namespace) -> dict:
             data = emu.epoch(t, TrueAntenna(i * 0.05, 0.0, 0.0, 0.55, 90.0, 90.0))
             head, last = data[: data.rindex(b"$")], data[data.rindex(b"$"):]
             os.write(master, head)
-            written = time.time()
+            written = time.monotonic()  # the receipt stamp's clock
             os.write(master, last)
             sample = await asyncio.wait_for(fixes.get(), 5.0)
             latencies.append((sample.received - written) * 1000.0)

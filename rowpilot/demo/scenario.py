@@ -11,6 +11,7 @@ the run includes a line acquisition.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from rowpilot.protocol.geodesy import LocalFrame
 from rowpilot.protocol.messages import VehicleKind
@@ -91,6 +92,9 @@ height_m = 1.4
 
 [navigator]
 mission = "{mission_file}"
+
+[security]
+grant_key_file = "{Path(event_log).with_name("grant.key")}"
 
 [supervisor]
 event_log = "{event_log}"

@@ -221,7 +221,7 @@ async def run_once(settings: ZenohSettings, vehicle: str | None, timeout_s: floa
     state, settled token list) or ``timeout_s``; print it; exit 1 if unreachable."""
     out = out or sys.stdout
     err = err or sys.stderr
-    deadline = time.time() + timeout_s
+    deadline = time.monotonic() + timeout_s
     endpoints = ", ".join(settings.connect) or "(no endpoint)"
     who = f"vehicle {vehicle} unreachable" if vehicle else "no vehicle reachable"
     bus = await connect_within(settings, timeout_s)
@@ -231,9 +231,9 @@ async def run_once(settings: ZenohSettings, vehicle: str | None, timeout_s: floa
         return EXIT_UNREACHABLE
     try:
         feed = Feed(bus, vehicle)
-        fleet = Fleet(params, time.time(), vehicle)
+        fleet = Fleet(params, time.monotonic(), vehicle)
         while True:
-            now = time.time()
+            now = time.monotonic()
             feed.drain(fleet, now)
             if fleet.complete(now) or now >= deadline:
                 break
@@ -342,7 +342,7 @@ async def request_mode(bus: Bus, vehicle: str, mode: m.Mode, timeout_s: float, s
     except (ServiceError, TimeoutError) as err:
         log.warning("engage query on %s failed: %s", key, err)
         replies = []
-    return engage_outcome(mode, replies, supervisor_alive, time.time())
+    return engage_outcome(mode, replies, supervisor_alive, time.monotonic())
 
 
 async def run_dashboard(settings: ZenohSettings, vehicle: str | None, args: argparse.Namespace) -> int:
@@ -357,7 +357,7 @@ async def run_dashboard(settings: ZenohSettings, vehicle: str | None, args: argp
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     ui = _Ui(endpoint=", ".join(settings.connect), vehicle=vehicle, keys_allowed=not args.read_only)
-    fleet = Fleet(MonitorParams(), time.time(), vehicle)
+    fleet = Fleet(MonitorParams(), time.monotonic(), vehicle)
     requests: Inbox[m.Mode] = Inbox(1, Overflow.DROP_NEWEST, "engage")
     redraw = asyncio.Event()
     period_s = 1.0 / args.refresh_hz
@@ -376,7 +376,7 @@ async def run_dashboard(settings: ZenohSettings, vehicle: str | None, args: argp
     with _cbreak(sys.stdin) as fd, Live(console=Console(), screen=True, auto_refresh=False) as live:
 
         def draw() -> None:
-            now = time.time()
+            now = time.monotonic()
             if feed is not None:
                 feed.drain(fleet, now)
             snap = _select(fleet, ui)

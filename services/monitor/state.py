@@ -27,6 +27,7 @@ from typing import Any, Final
 
 import msgspec
 
+from rowpilot.services.runtime.clock import to_wall
 from rowpilot.protocol import messages as m
 from rowpilot.protocol.errors import InvalidKeyError, MessageDecodeError
 from rowpilot.protocol.keys import ParsedKey, Signal, parse_key
@@ -338,7 +339,7 @@ class VehicleSnapshot:
         """Age of the newest supervisor/mode by the vehicle's own stamp: the link's
         delay plus the monitor's, if both clocks agree (same machine, or NTP)."""
         mode = self.mode
-        return None if mode is None else self._now(now) - mode.stamp
+        return None if mode is None else to_wall(self._now(now)) - mode.stamp
 
     def heading(self, now: float | None = None) -> tuple[float, str] | None:
         """The heading to show: dual-antenna GNSS while fresh, else the compass,

@@ -507,7 +507,9 @@ class NavigatorNode:
     def on_attitude(self, attitude: CompassAttitude, received: float) -> None:
         self._attitude = (attitude, received)
 
-    def on_fix(self, fix: GnssFix, now: float) -> NavOutput:
+    def on_fix(self, fix: GnssFix, received: float, now: float) -> NavOutput:
+        """One gnss/fix, ``received`` when it arrived (its age is judged on this
+        process's monotonic clock, never from the sender's wall-clock stamp)."""
         att = self._attitude
         att_fresh = att is not None and now - att[1] <= self.attitude_max_age_s
         if self._heading is not None and now - self._heading[1] <= self.heading_max_age_s:
@@ -529,7 +531,7 @@ class NavigatorNode:
                 events.append(self.navigator.load(self.path, self.mission_id, now, start_segment=segment))
         out = self.navigator.update(NavFix(east_m=east, north_m=north, heading_deg=heading_deg,
                                            speed_mps=fix.speed_mps or 0.0, quality=fix.quality,
-                                           age_s=now - fix.stamp, measured_east_m=fix.east_m,
+                                           age_s=now - received, measured_east_m=fix.east_m,
                                            measured_north_m=fix.north_m), now)
         if events:
             out = NavOutput(out.steer_request, out.state, events + out.events)

@@ -104,7 +104,7 @@ async def main(ctx: ServiceContext, mission: Mission, controller) -> None:
             fix = ctx.decode(sample, m.GnssFix, "gnss/fix")
             if fix is not None:
                 now = ctx.clock()
-                out = node.on_fix(fix, now)
+                out = node.on_fix(fix, sample.received, now)
                 if out.steer_request is not None:
                     req_pub.send(out.steer_request)
                     ctx.diag.tick("nav/steer_request", now)

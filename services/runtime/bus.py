@@ -16,7 +16,6 @@ import asyncio
 import collections
 import enum
 import logging
-import time
 from dataclasses import dataclass
 from typing import Any, Callable, Generic, TypeVar
 
@@ -24,6 +23,7 @@ import msgspec
 
 from rowpilot.protocol import messages
 from rowpilot.protocol.keys import keyexpr_intersects
+from rowpilot.services.runtime.clock import WALL_CLOCK_MIN_S, monotonic, to_wall
 from rowpilot.services.runtime.config import ZenohSettings
 from rowpilot.services.runtime.errors import TransportError
 
@@ -52,7 +52,7 @@ class Overflow(enum.Enum):
 class Sample:
     key: str
     payload: bytes
-    received: float  # UNIX seconds at the callback (receipt stamp)
+    received: float  # time.monotonic() at the callback (receipt stamp; runtime/clock.py)
     timestamp: float | None = None  # Zenoh HLC time of the sample, UNIX seconds
     deleted: bool = False
 
@@ -156,12 +156,25 @@ class Token(abc.ABC):
     def undeclare(self) -> None: ...
 
 
+def on_the_wire(msg: msgspec.Struct) -> msgspec.Struct:
+    """``msg`` with its time fields on the wall clock (runtime/clock.py): inside a
+    process ``stamp`` and ``grant_until`` are monotonic, on the wire UNIX seconds."""
+    stamp = getattr(msg, "stamp", None)
+    changes: dict[str, float] = {}
+    if stamp is not None and stamp < WALL_CLOCK_MIN_S:
+        changes["stamp"] = to_wall(stamp)
+    until = getattr(msg, "grant_until", None)
+    if until is not None and until < WALL_CLOCK_MIN_S:
+        changes["grant_until"] = to_wall(until)
+    return msgspec.structs.replace(msg, **changes) if changes else msg
+
+
 class Publisher(abc.ABC):
     @abc.abstractmethod
     def put(self, payload: bytes) -> None: ...
 
     def send(self, msg: msgspec.Struct) -> None:
-        self.put(messages.encode(msg))
+        self.put(messages.encode(on_the_wire(msg)))
 
     @abc.abstractmethod
     def undeclare(self) -> None: ...
@@ -295,7 +308,7 @@ class ZenohBus(Bus):
         inbox: Inbox[Sample] = Inbox(maxsize, overflow, keyexpr)
 
         def on_sample(s: Any) -> None:
-            item = Sample(str(s.key_expr), s.payload.to_bytes(), time.time(),
+            item = Sample(str(s.key_expr), s.payload.to_bytes(), monotonic(),
                           _hlc_seconds(s.timestamp), s.kind == zenoh.SampleKind.DELETE)
             self._hand_over(inbox, item)
 
@@ -311,7 +324,7 @@ class ZenohBus(Bus):
         inbox: Inbox[LivelinessChange] = Inbox(maxsize, Overflow.DROP_NEWEST, keyexpr)
 
         def on_change(s: Any) -> None:
-            self._hand_over(inbox, LivelinessChange(str(s.key_expr), s.kind == zenoh.SampleKind.PUT, time.time()))
+            self._hand_over(inbox, LivelinessChange(str(s.key_expr), s.kind == zenoh.SampleKind.PUT, monotonic()))
 
         self._declared.append(self._session.liveliness().declare_subscriber(keyexpr, on_change, history=True))
         return inbox
@@ -400,7 +413,7 @@ class FakeBus(Bus):
     code synchronously.
     """
 
-    def __init__(self, clock: Callable[[], float] = time.time) -> None:
+    def __init__(self, clock: Callable[[], float] = monotonic) -> None:
         self._clock = clock
         self._subs: list[_FakeSub] = []
         self._live_subs: list[_FakeSub] = []

@@ -289,6 +289,15 @@ class LaunchConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_o
     services: tuple[str, ...] = ()
 
 
+class SecurityConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Who may steer (docs/security.md). ``grant_key_file``: the vehicle's grant key,
+    created (0600) by the first of the supervisor and the bridges to start; only
+    they may read it: the supervisor signs its auto grants with it, the bridges
+    check them."""
+
+    grant_key_file: Annotated[str, Meta(pattern=_NON_BLANK, description="a non-empty path")] = "rowpilot-grant.key"
+
+
 class VehicleConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     """The whole file: ``id`` and ``kind`` from its ``[vehicle]`` table, one field per section."""
 
@@ -306,6 +315,7 @@ class VehicleConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_
     steering: SteeringConfig = SteeringConfig()
     supervisor: SupervisorConfig = SupervisorConfig()
     launch: LaunchConfig = LaunchConfig()
+    security: SecurityConfig = SecurityConfig()
 
 
 T = TypeVar("T", bound=msgspec.Struct)

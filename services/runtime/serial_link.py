@@ -5,7 +5,7 @@ One place for the device-handling rules every reader shares: open with pyserial
 and ``loop://`` all work), read whatever is available as soon as the descriptor
 is readable (no polling delay), and when the device fails or disappears (an
 unplugged USB adapter), log once, report the state change, and reopen with
-backoff until it is back. Bytes are stamped at receipt with the wall clock.
+backoff until it is back. Bytes are stamped at receipt on the monotonic clock.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ class SerialLink:
     """A serial device kept open: ``run()`` reads until cancelled, reopening on failure."""
 
     def __init__(self, settings: SerialSettings, on_data: DataHandler,
-                 on_state: StateHandler | None = None, clock: Callable[[], float] = time.time) -> None:
+                 on_state: StateHandler | None = None, clock: Callable[[], float] = time.monotonic) -> None:
         self.settings = settings
         self._on_data = on_data
         self._on_state = on_state or (lambda _up, _why: None)

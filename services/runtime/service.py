@@ -15,7 +15,6 @@ import asyncio
 import logging
 import signal
 import sys
-import time
 from dataclasses import dataclass
 from typing import Awaitable, Callable, TypeVar
 
@@ -26,6 +25,7 @@ from rowpilot.protocol.errors import MessageDecodeError
 from rowpilot.protocol.keys import KeySpace
 from rowpilot.protocol.messages import VehicleKind
 from rowpilot.services.runtime import config as cfgmod
+from rowpilot.services.runtime.clock import monotonic
 from rowpilot.services.runtime.bus import Bus, Sample, ZenohBus
 from rowpilot.services.runtime.config import VehicleConfig, ZenohMode, replace_section
 from rowpilot.services.runtime.diagnostics import Diagnostics
@@ -50,7 +50,9 @@ class ServiceContext:
     keys: KeySpace
     bus: Bus
     diag: Diagnostics
-    clock: Callable[[], float] = time.time
+    # Deadlines, ages and periods: monotonic (runtime/clock.py). Message stamps are
+    # put on the wall clock by the bus's publishers, never here.
+    clock: Callable[[], float] = monotonic
 
     def decode(self, sample: Sample, msg_type: type[M], stream: str) -> M | None:
         """A received sample as ``msg_type``, counted on ``stream``; a payload that
@@ -180,7 +182,7 @@ async def _run_connected(name: str, cfg: VehicleConfig, main: ServiceMain, bus: 
                          stop: asyncio.Event) -> int:
     keys = KeySpace(cfg.id)
     ctx = ServiceContext(name=name, config=cfg, keys=keys, bus=bus,
-                         diag=Diagnostics(name, time.time()))
+                         diag=Diagnostics(name, monotonic()))
     token = bus.liveliness_token(keys.health(name))
     log.info("%s: running for vehicle %s (%s)", name, cfg.id, cfg.kind.value)
 

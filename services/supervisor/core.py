@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any, Final
 
+from rowpilot.protocol.grant import GrantSigner
 from rowpilot.protocol.safety import within_grace
 from rowpilot.protocol.messages import (
     CompassAttitude,
@@ -576,8 +577,11 @@ class _Alarm:
 class Supervisor:
     """The supervisor's state machine. Starts in manual; see the module docstring."""
 
-    def __init__(self, params: SupervisorParams, now: float) -> None:
+    def __init__(self, params: SupervisorParams, now: float, signer: GrantSigner | None = None) -> None:
         self.params = params
+        # Signs every supervisor/mode (protocol/grant.py): without a signer the
+        # messages are unsigned and no bridge will steer on them (unit tests).
+        self._signer = signer
         self._obs = Observations()
         self._mode = Mode.MANUAL
         self._mode_since = now  # when the current mode was entered
@@ -603,9 +607,13 @@ class Supervisor:
     def mode_message(self) -> SupervisorMode:
         """The current supervisor/mode. The grant runs from the last check, never
         from a later time, so a stalled caller cannot stretch it."""
-        grant_until = self._checked_at + self.params.grant_ttl_s if self._mode is Mode.AUTO else None
-        return SupervisorMode(stamp=self._checked_at, mode=self._mode, reason=self._reason,
-                              grant_until=grant_until, seq=self._seq)
+        auto = self._mode is Mode.AUTO
+        grant_until = self._checked_at + self.params.grant_ttl_s if auto else None
+        # An auto grant answers the bridge's latest challenge (steer/status nonce).
+        nonce = self._obs.status.nonce if auto and self._obs.status is not None else None
+        mode = SupervisorMode(stamp=self._checked_at, mode=self._mode, reason=self._reason,
+                              grant_until=grant_until, seq=self._seq, nonce=nonce)
+        return mode if self._signer is None else self._signer.sign(mode)
 
     def alarms(self) -> tuple[SupervisorAlarm, ...]:
         """Every alarm that is active or latched (for republishing to a new monitor)."""

@@ -8,6 +8,13 @@ a change, else on the timer, carrying the auto grant and its expiry), changed
 alarms on supervisor/alarm and the events on supervisor/events, and an engage
 query is answered. On start the log's tail says how the last run ended; the
 supervisor always starts in manual.
+
+A write that fails is an input of the core (it trips to manual, raises
+EVENT_LOG_FAILED and refuses engage); an engagement whose events could not be
+written is answered as refused. While the log cannot be written the shell tries
+again every PROBE_PERIOD_S (an EVENT_LOG_RESUMED line), so the condition clears
+by itself once the disk has room again. A path that can never hold the log is
+refused before the service starts (exit 2).
 """
 
 from __future__ import annotations
@@ -15,18 +22,22 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+from dataclasses import replace
 from pathlib import Path
 
 from rowpilot.protocol import messages as m
 from rowpilot.protocol.errors import MessageDecodeError
 from rowpilot.protocol.keys import Signal
 from rowpilot.protocol.messages import Mode, VehicleKind
-from rowpilot.services.runtime.bus import INPUT_INBOX, Overflow, Request
+from rowpilot.services.runtime.bus import INPUT_INBOX, Overflow, Request, on_the_wire
 from rowpilot.services.runtime.errors import ConfigError, ServiceError
+from rowpilot.protocol.grant import GrantSigner
+from rowpilot.services.runtime.grant_key import load_or_create_grant_key
 from rowpilot.services.runtime.schedule import ticks
 from rowpilot.services.runtime.service import ServiceContext, run_service
-from rowpilot.services.supervisor.core import Outputs, Supervisor, SupervisorParams
-from rowpilot.services.supervisor.eventlog import EventLog, read_tail
+from rowpilot.services.runtime.config import VehicleConfig, replace_section
+from rowpilot.services.supervisor.core import EventKind, Outputs, Supervisor, SupervisorParams, check_event_log
+from rowpilot.services.supervisor.eventlog import EventLog, EventLogError, check_path, read_tail
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +54,25 @@ def run(args: argparse.Namespace) -> int:
     async def entry(ctx: ServiceContext) -> None:
         await main(ctx, args.event_log)
 
-    return run_service("supervisor", args, entry, default_kind=kind)
+    return run_service("supervisor", args, entry, default_kind=kind,
+                       adjust=lambda cfg: event_log_config(cfg, args.event_log))
+
+
+def event_log_config(cfg: VehicleConfig, override: Path | None = None) -> VehicleConfig:
+    """``cfg`` with ``--event-log`` applied and its event log path checked before
+    anything starts: a path that can never hold the log (a device, a FIFO, a
+    directory, a parent that is a file, /proc, /sys, a read-only file system) is
+    a ConfigError naming it (exit 2, one line)."""
+    if override is not None:
+        cfg = replace_section(cfg, source="--event-log",
+                              supervisor=replace_section(cfg.supervisor, source="--event-log",
+                                                         event_log=str(override)))
+    try:
+        check_path(cfg.supervisor.event_log)
+    except EventLogError as err:
+        key = "--event-log" if override is not None else "supervisor.event_log"
+        raise ConfigError(f"supervisor: {key}: {err}") from err
+    return cfg
 
 
 class _Shell:
@@ -56,34 +85,27 @@ class _Shell:
         # Alarms and events are few and must not be lost to a congested link (block, not drop).
         self.alarm_pub = ctx.bus.publisher(keys.key(Signal.SUPERVISOR_ALARM), block=True)
         self.event_pub = ctx.bus.publisher(keys.key(Signal.SUPERVISOR_EVENTS), block=True)
+        # While the log cannot be written: since when, and how many events missed it.
+        self._failed_since: float | None = None
+        self._unlogged = 0
 
     def _append(self, out: Outputs) -> str | None:
         """One write + fsync per decision; the error text when it failed."""
         try:
-            self.log.append_many(out.events)
+            self.log.append_many([on_the_wire(e) for e in out.events])  # stamps on the wall clock
         except ServiceError as err:
             return str(err)
         return None
 
-    def handle(self, out: Outputs) -> None:
-        """Log first (fsync), then announce. Whether the log can be written is an
-        input of the core (it refuses and ends auto while it cannot)."""
+    def handle(self, out: Outputs) -> Outputs:
+        """Log first (fsync), then announce; returns what was announced (its
+        ``reply`` answers a request). Whether the log can be written is an input
+        of the core: a failed write tells it at once (it trips, raises
+        EVENT_LOG_FAILED and refuses engage); only :meth:`probe` tells it the log
+        is writable again (a decision with no events writes nothing: no proof)."""
         error = self._append(out)
-        if error != self.core.observations.event_log_error:
-            if error is not None:
-                log.error("supervisor: event log failed (%s): manual until it can be written", error)
-            else:
-                log.warning("supervisor: event log writable again")
-            more = self.core.on_event_log(error, self.ctx.clock())
-            if error is None:
-                self._append(more)
-            reply = out.reply
-            if error is not None and reply is not None and reply.accepted and reply.mode is Mode.AUTO:
-                # The engagement could not be recorded, so it did not happen.
-                reply = m.EngageReply(accepted=False, mode=more.mode.mode,
-                                      reason=f"refused: event log not writable: {error}")
-            out = Outputs(mode=more.mode, mode_changed=out.mode_changed or more.mode_changed,
-                          alarms=out.alarms + more.alarms, events=out.events + more.events, reply=reply)
+        if error is not None:
+            out = self._log_failed(out, error)
         if out.mode_changed:
             self.publish_mode(out.mode)
             if out.mode.mode is Mode.MANUAL:
@@ -94,6 +116,58 @@ class _Shell:
             self.alarm_pub.send(alarm)
         for event in out.events:
             self.event_pub.send(event)
+        return out
+
+    def _log_failed(self, out: Outputs, error: str) -> Outputs:
+        """``out`` could not be logged: the core hears it (a new error text only),
+        and an engagement that could not be recorded did not happen."""
+        now = self.ctx.clock()
+        self._unlogged += len(out.events)
+        if self._failed_since is None:
+            self._failed_since = now
+            log.error("supervisor: event log failed (%s): manual, engage refused until it can be written", error)
+        if error != self.core.observations.event_log_error:
+            more = self.core.on_event_log(error, now)
+            if self._append(more) is not None:  # the trip itself: recorded if it fits
+                self._unlogged += len(more.events)
+            out = Outputs(mode=more.mode, mode_changed=out.mode_changed or more.mode_changed,
+                          alarms=out.alarms + more.alarms, events=out.events + more.events, reply=out.reply)
+        reply = out.reply
+        failure = check_event_log(self.core.observations)
+        if reply is not None and reply.accepted and reply.mode is Mode.AUTO and failure is not None:
+            # The core's own refusal text for an unwritable log.
+            out = replace(out, reply=m.EngageReply(accepted=False, mode=self.core.mode,
+                                                   reason=f"refused: {failure.text()}"))
+        return out
+
+    def probe(self) -> None:
+        """While the log cannot be written (every PROBE_PERIOD_S): reopen it if
+        need be and write the record of the gap (EVENT_LOG_RESUMED); once that is
+        on disk the core hears the log is writable again (the alarm clears, an
+        engage can be accepted). A failed try leaves nothing on disk."""
+        error = self.core.observations.event_log_error
+        if error is None:
+            return
+        now = self.ctx.clock()
+        since = self._failed_since if self._failed_since is not None else now
+        record = m.SupervisorEvent(stamp=now, kind=EventKind.EVENT_LOG_RESUMED.value, detail={
+            "error": error, "failed_for_s": round(now - since, 3), "unlogged_events": self._unlogged})
+        try:
+            self.log.reopen_if_lost()
+        except ServiceError as err:
+            log.debug("supervisor: event log still cannot be opened: %s", err)
+            return
+        free = self.log.free_bytes()
+        if free is not None and free < PROBE_HEADROOM_BYTES:
+            return  # a nearly full disk would fail again at the next decision
+        if self._append(Outputs(mode=self.core.mode_message(), events=(record,))) is not None:
+            return
+        log.warning("supervisor: event log writable again after %.1f s (%d event(s) not logged)",
+                    now - since, self._unlogged)
+        self._failed_since = None
+        self._unlogged = 0
+        self.event_pub.send(record)
+        self.handle(self.core.on_event_log(None, now))
 
     def publish_mode(self, msg: m.SupervisorMode) -> None:
         self.mode_pub.send(msg)
@@ -104,15 +178,20 @@ class _Shell:
 async def main(ctx: ServiceContext, event_log_path: Path | None = None) -> None:
     try:
         params = SupervisorParams.from_config(ctx.config)
+        signer = GrantSigner(load_or_create_grant_key(ctx.config.security.grant_key_file), ctx.config.id)
     except ConfigError as err:
         raise ConfigError(f"supervisor: {err}") from err
     path = event_log_path or Path(ctx.config.supervisor.event_log)
-    tail = read_tail(path)
+    try:
+        tail = read_tail(path)
+        event_log = EventLog(path, ctx.config.supervisor.event_log_max_bytes)
+    except EventLogError as err:  # a start-up that cannot use the path (run() checks it first)
+        raise ConfigError(f"supervisor: {err}") from err
     if tail.torn_last_line:
         log.warning("supervisor: the event log %s ended in a torn line (the last run was killed mid-write)", path)
     now = ctx.clock()
-    core = Supervisor(params, now)
-    with EventLog(path, ctx.config.supervisor.event_log_max_bytes) as event_log:
+    core = Supervisor(params, now, signer)
+    with event_log:
         shell = _Shell(ctx, core, event_log)
         shell.handle(core.start(now, tail.last_run, tail.last_mode, tail.torn_last_line))
         log.info("supervisor: started in manual; last run: %s; required services: %s", tail.last_run.value,
@@ -123,6 +202,7 @@ async def main(ctx: ServiceContext, event_log_path: Path | None = None) -> None:
                 tg.create_task(_liveliness(ctx, shell))
                 tg.create_task(_requests(ctx, shell))
                 tg.create_task(_timer(ctx, shell))
+                tg.create_task(_probe_event_log(shell))
         finally:
             shell.handle(core.shutdown(ctx.clock()))
 
@@ -181,12 +261,23 @@ def _answer(ctx: ServiceContext, shell: _Shell, req: Request) -> None:
         req.reply(m.encode(m.EngageReply(accepted=False, reason=f"bad request: {err.reason} ({err.field})",
                                          mode=shell.core.mode)))
         return
-    out = shell.core.request(ask.mode, ctx.clock(), ask.requester)
-    shell.handle(out)
+    out = shell.handle(shell.core.request(ask.mode, ctx.clock(), ask.requester))
     reply = out.reply or m.EngageReply(accepted=False, reason="no answer", mode=shell.core.mode)
     log.info("supervisor: %s request from %s: %s (%s)", ask.mode.value, ask.requester or "?",
              "accepted" if reply.accepted else "refused", reply.reason)
     req.reply(m.encode(reply))
+
+
+PROBE_PERIOD_S = 1.0  # while the event log cannot be written: how often a write is tried again
+# ... and the room it must have on disk first: a few dozen decisions' events
+# (150-600 bytes each), so that recovery does not flap while the disk is all but full.
+PROBE_HEADROOM_BYTES = 16 * 1024
+
+
+async def _probe_event_log(shell: _Shell) -> None:
+    while True:
+        await asyncio.sleep(PROBE_PERIOD_S)
+        shell.probe()
 
 
 TICK_HZ = 200.0  # deadline checks: a silence is seen within 5 ms of its deadline
