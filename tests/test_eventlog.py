@@ -6,12 +6,21 @@ is there and parses, the torn last line is reported (not fatal), and the next
 writer starts on a fresh line. Also: fsync before append returns, rotation by
 size (with the directory fsynced), reading the tail across a rotation, how the
 last run ended, corrupt content never raising, unwritable paths named.
+
+Bounded reads and refused paths: the tail of a 200 MB sparse file costs at most
+``tail_bytes`` of reads (counted by the kernel, /proc/self/io), /dev/full, a
+FIFO, a socket, a directory, a parent that is a file, /proc and /sys are
+refused with an EventLogPathError (a ConfigError) naming the path. A failed
+write (a real full tmpfs, or an injected short write + ENOSPC) leaves the file
+as it was, rotation included.
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import signal
+import socket
 import stat
 import subprocess
 import sys
@@ -22,9 +31,17 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rowpilot.protocol.messages import Mode, SupervisorEvent, decode, encode
-from rowpilot.services.runtime.errors import ServiceError
+from rowpilot.services.runtime.errors import ConfigError, ServiceError
 from rowpilot.services.supervisor.core import EventKind, LastRun
-from rowpilot.services.supervisor.eventlog import EventLog, EventLogError, TailReport, read_tail
+from rowpilot.services.supervisor.eventlog import (
+    DEFAULT_TAIL_BYTES,
+    EventLog,
+    EventLogError,
+    EventLogPathError,
+    TailReport,
+    check_path,
+    read_tail,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -280,6 +297,330 @@ def test_append_after_close_raises(tmp_path: Path) -> None:
     log.close()  # idempotent
     with pytest.raises(EventLogError, match="closed"):
         log.append(ev(0))
+
+
+# -- bounded reads, refused paths ------------------------------------------------------------------
+
+
+def _rchar() -> int:
+    """Bytes this process has read through read(2)/pread(2) so far (the kernel's
+    count; reading /proc/self/io itself adds a few hundred bytes)."""
+    for line in Path("/proc/self/io").read_text().splitlines():
+        if line.startswith("rchar:"):
+            return int(line.split()[1])
+    raise AssertionError("no rchar in /proc/self/io")
+
+
+MEASURE_SLACK = 1024  # the bytes of /proc/self/io read by _rchar itself
+
+
+def test_the_tail_of_a_200_mb_sparse_log_reads_at_most_tail_bytes(tmp_path: Path) -> None:
+    path = tmp_path / "events.jsonl"
+    with open(path, "wb"):
+        pass
+    os.truncate(path, 200 * 1024 * 1024)  # as truncate(1) makes it: a hole, no newline
+    backup = path.with_name("events.jsonl.1")
+    with open(backup, "wb"):
+        pass
+    os.truncate(backup, 200 * 1024 * 1024)
+    before = _rchar()
+    with EventLog(path, max_bytes=1 << 40) as log:  # reads one byte: does the file end in a newline?
+        for i in range(3):
+            log.append(ev(i))
+    opened = _rchar() - before
+    before = _rchar()
+    report = read_tail(path, max_events=100)
+    read = _rchar() - before
+    assert seqs(report) == [0, 1, 2] and not report.torn_last_line
+    # The log holds 3 events, so the backup is read too: two windows at most.
+    assert read <= 2 * DEFAULT_TAIL_BYTES + MEASURE_SLACK, read
+    assert opened <= MEASURE_SLACK, opened
+    before = _rchar()
+    small = read_tail(path, max_events=2, tail_bytes=4096)
+    assert _rchar() - before <= 4096 + MEASURE_SLACK and seqs(small) == [1, 2]  # enough events: no backup read
+
+
+# A child with its address space capped at 1 GiB: reading /dev/full whole would
+# hit the cap (MemoryError) instead of the OOM killer.
+_DEV_FULL_CHILD = """
+import resource, sys
+resource.setrlimit(resource.RLIMIT_AS, (1 << 30, 1 << 30))
+from rowpilot.services.supervisor.eventlog import EventLog, EventLogPathError, check_path, read_tail
+for call in (lambda: read_tail("/dev/full"), lambda: EventLog("/dev/full", max_bytes=4096),
+             lambda: check_path("/dev/full")):
+    try:
+        call()
+    except EventLogPathError as err:
+        print(err)
+    else:
+        sys.exit("accepted /dev/full")
+"""
+
+
+def test_dev_full_is_refused_without_reading_it() -> None:
+    done = subprocess.run([sys.executable, "-c", _DEV_FULL_CHILD], capture_output=True, text=True, timeout=60,
+                          cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert done.returncode == 0, done.stderr[-2000:]
+    lines = done.stdout.splitlines()
+    assert lines == ["/dev/full: the event log must be a regular file, not a character device"] * 3
+
+
+@pytest.mark.timeout(20)  # a FIFO opened without O_NONBLOCK would block forever
+def test_a_fifo_is_refused_without_blocking(tmp_path: Path) -> None:
+    fifo = tmp_path / "events.fifo"
+    os.mkfifo(fifo)
+    for call in (lambda: read_tail(fifo), lambda: EventLog(fifo, max_bytes=4096), lambda: check_path(fifo)):
+        with pytest.raises(EventLogPathError, match=f"{fifo}: the event log must be a regular file, not a FIFO"):
+            call()
+
+
+def test_a_directory_and_a_socket_are_refused(tmp_path: Path) -> None:
+    directory = tmp_path / "events.d"
+    directory.mkdir()
+    sock_path = Path(f"/tmp/rowpilot-evlog-{os.getpid()}.sock")  # AF_UNIX paths are short
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    sock.bind(str(sock_path))
+    try:
+        for path, kind in ((directory, "a directory"), (sock_path, "a socket")):
+            for call in (lambda: read_tail(path), lambda: EventLog(path, max_bytes=4096), lambda: check_path(path)):
+                with pytest.raises(EventLogPathError, match=f"{path}: the event log must be a regular file, not {kind}"):
+                    call()
+    finally:
+        sock.close()
+        sock_path.unlink()
+
+
+def test_a_symlink_to_a_device_is_refused(tmp_path: Path) -> None:
+    link = tmp_path / "events.jsonl"
+    link.symlink_to("/dev/null")
+    with pytest.raises(EventLogPathError, match="not a character device"):
+        EventLog(link, max_bytes=4096)
+    with pytest.raises(EventLogPathError, match="not a character device"):
+        read_tail(link)
+
+
+def test_a_parent_that_is_a_file_is_refused_naming_it(tmp_path: Path) -> None:
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    for bad in (blocker / "events.jsonl", blocker / "deeper" / "events.jsonl"):
+        with pytest.raises(EventLogPathError) as info:
+            check_path(bad)
+        assert str(info.value) == f"{bad}: the event log's parent {blocker} is not a directory (it is a regular file)"
+        assert isinstance(info.value, ConfigError) and isinstance(info.value, EventLogError)
+        with pytest.raises(EventLogPathError, match="is not a directory"):
+            EventLog(bad, max_bytes=4096)
+    assert blocker.read_text() == "not a directory"
+
+
+@pytest.mark.parametrize("path", ["/proc/rowpilot-events.jsonl", "/proc/self/events.jsonl", "/proc",
+                                  "/sys/rowpilot/events.jsonl", "/sys/kernel/events.jsonl"])
+def test_kernel_file_systems_are_refused(path: str) -> None:
+    root = "/" + path.split("/")[1]
+    with pytest.raises(EventLogPathError, match=f"^{path}: the event log cannot be under {root} "):
+        check_path(path)
+    with pytest.raises(EventLogPathError, match=f"^{path}: the event log cannot be under {root} "):
+        EventLog(path, max_bytes=4096)
+
+
+def test_a_symlink_into_proc_is_refused(tmp_path: Path) -> None:
+    link = tmp_path / "events.jsonl"
+    link.symlink_to("/proc/version")  # a "regular file" there
+    with pytest.raises(EventLogPathError, match="cannot be under /proc"):
+        check_path(link)
+
+
+def test_a_missing_file_and_missing_directories_are_fine_and_not_created(tmp_path: Path) -> None:
+    path = tmp_path / "new" / "dir" / "events.jsonl"
+    assert check_path(path) == path
+    assert not (tmp_path / "new").exists()
+    with EventLog(path, max_bytes=4096) as log:
+        log.append(ev(0))
+    assert check_path(path) == path  # an existing regular file
+
+
+def test_a_read_only_file_system_is_refused(tmp_path: Path) -> None:
+    mnt = tmp_path / "ro"
+    mnt.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k,ro", "tmpfs", str(mnt)], capture_output=True,
+                          text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a read-only tmpfs here: {done.stderr.strip()}")
+    try:
+        with pytest.raises(EventLogPathError, match=f"its directory {mnt} is on a read-only file system"):
+            check_path(mnt / "events.jsonl")
+    finally:
+        subprocess.run(["umount", str(mnt)], check=True)
+
+
+# -- a failed write leaves nothing behind ------------------------------------------------------------
+
+
+def _short_write_then_enospc(monkeypatch: pytest.MonkeyPatch, failing: dict[str, bool]) -> None:
+    """os.write as on a disk that fills mid-line: half the data goes through, then ENOSPC."""
+    real_write = os.write
+
+    def write(fd: int, data: bytes) -> int:
+        if not failing["on"]:
+            return real_write(fd, data)
+        if failing.setdefault("short_done", False):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        failing["short_done"] = True
+        return real_write(fd, bytes(data[: max(1, len(data) // 2)]))
+
+    monkeypatch.setattr(os, "write", write)
+
+
+def test_a_short_write_then_enospc_is_undone(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "events.jsonl"
+    log = EventLog(path, max_bytes=1_000_000)
+    log.append(ev(0))
+    before = path.read_bytes()
+    failing = {"on": True}
+    _short_write_then_enospc(monkeypatch, failing)
+    with pytest.raises(EventLogError, match="No space left on device"):
+        log.append_many([ev(1), ev(2, pad="x" * 500)])
+    assert path.read_bytes() == before, "a torn line was left behind"
+    report = read_tail(path)
+    assert not report.torn_last_line and report.corrupt_lines == 0 and seqs(report) == [0]
+    failing["on"] = False
+    log.append(ev(3))
+    assert path.read_bytes() == before + encode(ev(3)) + b"\n"
+    log.close()
+
+
+def test_after_an_undo_that_fails_the_next_line_starts_fresh(tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "events.jsonl"
+    log = EventLog(path, max_bytes=1_000_000)
+    log.append(ev(0))
+    failing = {"on": True}
+    _short_write_then_enospc(monkeypatch, failing)
+
+    def no_truncate(fd: int, length: int) -> None:
+        raise OSError(errno.EIO, os.strerror(errno.EIO))
+
+    monkeypatch.setattr(os, "ftruncate", no_truncate)
+    with pytest.raises(EventLogError):
+        log.append(ev(1, pad="y" * 300))
+    assert read_tail(path).torn_last_line  # the torn half is on disk
+    failing["on"] = False
+    log.append(ev(2))
+    report = read_tail(path)
+    assert seqs(report) == [0, 2] and report.corrupt_lines == 1 and not report.torn_last_line
+    log.close()
+
+
+def test_a_lost_descriptor_and_a_deleted_file_are_reopened(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "events.jsonl"
+    line_len = len(encode(ev(0))) + 1
+    log = EventLog(path, max_bytes=line_len * 2, backups=2)
+    log.append(ev(0))
+    log.append(ev(1))
+    real_open = os.open
+    calls = {"n": 0}
+
+    def open_fails_once(p, flags, *args):  # the rotation's new file cannot be created
+        if str(p) == str(path) and calls["n"] == 0:
+            calls["n"] += 1
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_open(p, flags, *args)
+
+    monkeypatch.setattr(os, "open", open_fails_once)
+    with pytest.raises(EventLogError, match="No space left"):
+        log.append(ev(2))
+    assert not log.is_open
+    with pytest.raises(EventLogError, match="closed"):
+        log.append(ev(3))
+    log.reopen_if_lost()
+    log.append(ev(4))
+    assert seqs(read_tail(path)) == [0, 1, 4]
+    path.unlink()  # deleted (to make room): appending to the old descriptor would go nowhere
+    log.reopen_if_lost()
+    log.append(ev(5))
+    assert [decode(x, SupervisorEvent).detail["seq"] for x in path.read_bytes().splitlines()] == [5]
+    log.reopen_if_lost()  # still the same file: nothing reopened, nothing lost
+    log.append(ev(6))
+    assert [decode(x, SupervisorEvent).detail["seq"] for x in path.read_bytes().splitlines()] == [5, 6]
+    log.close()
+
+
+@pytest.fixture
+def tiny_tmpfs(tmp_path: Path):
+    """A 64 KiB tmpfs (a disk that really fills); skipped where mount is not
+    permitted (the injected short write + ENOSPC above covers the same code)."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)], capture_output=True,
+                          text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({done.stderr.strip()}); "
+                    "test_a_short_write_then_enospc_is_undone covers the undo with an injected ENOSPC")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", str(mnt)], check=True)
+
+
+def _fill(directory: Path) -> Path:
+    """Write zeros to a filler file until the file system is full."""
+    filler = directory / "filler"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT, 0o644)
+    try:
+        while True:
+            try:
+                if os.write(fd, bytes(4096)) == 0:
+                    break
+            except OSError as err:
+                assert err.errno == errno.ENOSPC
+                break
+    finally:
+        os.close(fd)
+    return filler
+
+
+def test_a_really_full_disk_fails_cleanly_and_rotation_survives_it(tiny_tmpfs: Path) -> None:
+    path = tiny_tmpfs / "events.jsonl"
+    line_len = len(encode(ev(100, pad="p" * 100))) + 1
+    log = EventLog(path, max_bytes=line_len * 6, backups=2)  # a rotation every six lines
+    acked: list[int] = []
+    for i in range(100, 110):
+        log.append(ev(i, pad="p" * 100))
+        acked.append(i)
+    filler = _fill(tiny_tmpfs)
+    failed = 0
+    i = 110
+    files = [path.with_name(f"events.jsonl.{k}") for k in (2, 1)] + [path]
+
+    def on_disk() -> list[bytes]:
+        return [line for f in files if f.exists() for line in f.read_bytes().splitlines(keepends=True)]
+
+    try:
+        while failed < 3:  # the last page of the live file fills, then every write fails
+            before = on_disk()
+            try:
+                log.append(ev(i, pad="p" * 100))
+                acked.append(i)
+            except EventLogError as err:
+                assert "No space left on device" in str(err) and str(path) in str(err)
+                failed += 1
+                # Nothing torn, nothing lost (a rotation may have moved the oldest file out).
+                after = on_disk()
+                assert after == before[len(before) - len(after):], "a failed write changed the log"
+                assert all(line.endswith(b"\n") for line in after)
+                log.reopen_if_lost()  # a rotation may have lost the descriptor
+            i += 1
+            assert i < 1000, "the disk never filled"
+        filler.unlink()
+        for j in range(i, i + 20):  # space is back: appends and rotations work again
+            log.append(ev(j, pad="p" * 100))
+            acked.append(j)
+    finally:
+        log.close()
+    got = [decode(line, SupervisorEvent).detail["seq"] for line in on_disk()]
+    assert got == acked[-len(got):] and len(got) >= 12  # contiguous up to the last acknowledged line
+    assert all(f.exists() and f.stat().st_size <= line_len * 6 for f in files)
+    report = read_tail(path, max_events=1000)
+    assert report.corrupt_lines == 0 and not report.torn_last_line
 
 
 # -- the acceptance test: SIGKILL mid-write --------------------------------------------------------

@@ -71,7 +71,7 @@ def event_log_config(cfg: VehicleConfig, override: Path | None = None) -> Vehicl
         check_path(cfg.supervisor.event_log)
     except EventLogError as err:
         key = "--event-log" if override is not None else "supervisor.event_log"
-        raise ConfigError(f"supervisor: {key}: {err}") from err
+        raise ConfigError(f"{key}: {err}") from err  # run_service prefixes the service's name
     return cfg
 
 
