@@ -81,7 +81,8 @@ def with_overrides(cfg: VehicleConfig, args: argparse.Namespace) -> VehicleConfi
 
 def run(args: argparse.Namespace) -> int:
     try:
-        cfg = with_overrides(resolve_config(args, default_kind=m.VehicleKind.TRACKED), args)
+        cfg = with_overrides(resolve_config(args, default_kind=m.VehicleKind.TRACKED,
+                                            only_kind=m.VehicleKind.TRACKED), args)
         key = load_or_create_grant_key(cfg.security.grant_key_file)
     except ConfigError as err:
         setup_logging(args.log_level)
@@ -164,8 +165,7 @@ class SerialBridge:
         self.gate.on_mode(m.decode(sample.payload, m.SupervisorMode, sample.key), sample.received)
 
     def _on_command(self, sample: Sample) -> None:
-        if not self.gate.on_command(m.decode(sample.payload, m.SteerCommand, sample.key), sample.received):
-            self.ctx.diag.count("commands_wrong_kind")
+        self.gate.on_command(m.decode(sample.payload, m.SteerCommand, sample.key), sample.received)
 
     # -- the port ---------------------------------------------------------------------------
 
@@ -273,5 +273,10 @@ class SerialBridge:
             for name in ("p1", "p50", "p99", "min", "max"):
                 counters[f"tx_period_{name}_us"] = round(getattr(stats, f"{name}_ms") * 1000.0)
         counters["tx_skipped_ticks"] = self._skipped_ticks
-        counters["grant_refused"] = self.gate.grants.refused
-        counters["grant_trips"] = self.gate.grants.trips
+        grants = self.gate.grants
+        counters["grant_refused"] = grants.refused
+        counters["grant_trips"] = grants.trips
+        counters["grant_forged"] = grants.forged  # supervisor/mode without a valid signature
+        counters["commands_forged"] = grants.commands_forged
+        counters["commands_refused"] = grants.commands_refused
+        counters["commands_wrong_kind"] = self.gate.commands.wrong_kind

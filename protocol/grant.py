@@ -29,22 +29,26 @@ from typing import Final
 import msgspec
 
 from rowpilot.protocol.errors import ProtocolError
-from rowpilot.protocol.messages import Mode, SteerStatus, SupervisorMode
+from rowpilot.protocol.messages import Mode, SteerCommand, SteerStatus, SupervisorMode
 
 __all__ = [
     "GRANT_KEY_BYTES",
+    "CommandSigner",
     "GrantKeyError",
     "GrantSigner",
     "StandInSupervisor",
     "grant_tag",
     "parse_grant_key",
     "format_grant_key",
+    "command_tag",
+    "verify_command",
     "verify_grant",
 ]
 
 GRANT_KEY_BYTES: Final = 32
 TAG_HEX_CHARS: Final = 32  # 128 bits of HMAC-SHA256: forging needs ~2^128 tries
 _DOMAIN: Final = b"rowpilot-grant-v1"
+_COMMAND_DOMAIN: Final = b"rowpilot-command-v1"
 
 
 class GrantKeyError(ProtocolError):
@@ -77,6 +81,19 @@ def grant_tag(key: bytes, vehicle: str, mode: SupervisorMode) -> str:
     return hmac.new(key, body, hashlib.sha256).hexdigest()[:TAG_HEX_CHARS]
 
 
+def command_tag(key: bytes, vehicle: str, command: SteerCommand) -> str:
+    """The tag of a steer/command: over every field but the stamp (put on the wall
+    clock after signing) and the tag itself, the echoed challenge included."""
+    body = msgspec.json.encode(msgspec.structs.replace(command, stamp=0.0, sig=""))
+    return hmac.new(key, b"|".join((_COMMAND_DOMAIN, vehicle.encode(), body)), hashlib.sha256).hexdigest()[:TAG_HEX_CHARS]
+
+
+def verify_command(key: bytes, vehicle: str, command: SteerCommand) -> bool:
+    if len(command.sig) != TAG_HEX_CHARS:
+        return False
+    return hmac.compare_digest(command_tag(key, vehicle, command), command.sig)
+
+
 def verify_grant(key: bytes, vehicle: str, mode: SupervisorMode) -> bool:
     """True when ``mode`` was signed with ``key`` for ``vehicle`` (constant time)."""
     if len(mode.sig) != TAG_HEX_CHARS:
@@ -95,6 +112,28 @@ class GrantSigner:
 
     def sign(self, mode: SupervisorMode) -> SupervisorMode:
         return msgspec.structs.replace(mode, sig=grant_tag(self._key, self.vehicle, mode))
+
+    def sign_command(self, command: SteerCommand) -> SteerCommand:
+        return msgspec.structs.replace(command, sig=command_tag(self._key, self.vehicle, command))
+
+
+class CommandSigner:
+    """What the steering service signs its steer/command with: the vehicle's key and
+    the bridge's latest challenge (:meth:`saw` every steer/status). A bridge takes
+    only commands signed so and answering a live challenge of its own: no other
+    publisher can set the steering target under a genuine grant, and a recorded
+    command cannot be replayed."""
+
+    def __init__(self, signer: GrantSigner) -> None:
+        self.signer = signer
+        self.nonce: int | None = None
+
+    def saw(self, status: SteerStatus) -> None:
+        if status.nonce is not None:
+            self.nonce = status.nonce
+
+    def sign(self, command: SteerCommand) -> SteerCommand:
+        return self.signer.sign_command(msgspec.structs.replace(command, nonce=self.nonce))
 
 
 class StandInSupervisor:
@@ -116,4 +155,5 @@ class StandInSupervisor:
                                                seq=seq, nonce=self.nonce))
 
     def manual(self, seq: int, now: float, reason: str = "") -> SupervisorMode:
-        return self.signer.sign(SupervisorMode(stamp=now, mode=Mode.MANUAL, reason=reason, seq=seq))
+        return self.signer.sign(SupervisorMode(stamp=now, mode=Mode.MANUAL, reason=reason, seq=seq,
+                                               nonce=self.nonce))

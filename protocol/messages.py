@@ -232,6 +232,8 @@ class SteerCommand(Message, frozen=True, kw_only=True):
     # Actuator faults the steering service has latched ("stuck", "runaway"): the
     # supervisor trips on a non-empty list.
     faults: list[str] = []
+    nonce: Nonce | None = None  # the bridge challenge it answers (protocol/grant.py)
+    sig: Annotated[str, msgspec.Meta(max_length=64)] = ""
 
 
 class SteerStatus(Message, frozen=True, kw_only=True):

@@ -36,7 +36,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Final
 
-from rowpilot.protocol.grant import verify_grant
+from rowpilot.protocol.grant import verify_command, verify_grant
 from rowpilot.protocol.messages import Mode, SteerCommand, SteerStatus, SupervisorMode, ValveDirection, VehicleKind
 from rowpilot.protocol.safety import COMMAND_TIMEOUT_MAX_S, GRANT_MAX_AGE_S
 from rowpilot.protocol.steering_can import (
@@ -146,10 +146,14 @@ class GrantKeeper:
         self._nonces = nonces
         self._challenges: dict[int, float] = {}  # nonce -> issued; pruned at max_age_s (about 10 at 50 Hz)
         self._grant: Grant | None = None
+        self._manual_floor = -math.inf  # challenge of the last signed manual: older grants are over
+        self._command_floor = -math.inf  # challenge of the last genuine command: no older one is taken
         self._latched = True
         self._tripped_seq: int | None = None
         self.refused = 0  # signed auto messages refused (latched, replayed, unknown challenge)
         self.forged = 0  # messages without a valid signature
+        self.commands_forged = 0  # steer/commands without the steering service's signature
+        self.commands_refused = 0  # signed steer/commands answering no live challenge (replayed, late)
         self.trips = 0
 
     @property
@@ -185,13 +189,17 @@ class GrantKeeper:
             return
         if mode.mode is not Mode.AUTO:
             # The supervisor has left auto: this also acknowledges a latched trip (as
-            # the host's manual frame does for the ECU).
+            # the host's manual frame does for the ECU). No auto grant answering an
+            # older challenge counts after it (a replay of the grant it ended).
             self._grant = None
             self._latched = False
+            issued = self._live_challenge(mode.nonce, received)
+            if issued is not None:
+                self._manual_floor = max(self._manual_floor, issued)
             return
-        challenged = self._challenges.get(mode.nonce) if mode.nonce is not None else None
-        if challenged is None or not 0.0 <= received - challenged < self.max_age_s:
-            self.refused += 1  # a replayed or late grant: it answers no live challenge
+        challenged = self._live_challenge(mode.nonce, received)
+        if challenged is None or challenged <= self._manual_floor:
+            self.refused += 1  # a replayed or late grant: it answers no live challenge after the last manual
             return
         if self._latched:
             if self._tripped_seq is None or mode.seq == self._tripped_seq:
@@ -204,6 +212,26 @@ class GrantKeeper:
             return
         self._tripped_seq = None
         self._grant = Grant(mode.seq, challenged, received)
+
+    def _live_challenge(self, nonce: int | None, received: float) -> float | None:
+        """When ``nonce`` was issued, if it is one of ours issued less than max_age_s before ``received``."""
+        issued = self._challenges.get(nonce) if nonce is not None else None
+        if issued is None or not 0.0 <= received - issued < self.max_age_s:
+            return None
+        return issued
+
+    def command_is_genuine(self, command: SteerCommand, received: float) -> bool:
+        """A steer/command signed with the vehicle's key (the steering service's) and
+        answering a live challenge of this bridge: anything else is not a command."""
+        if self._key is None or not verify_command(self._key, self.vehicle, command):
+            self.commands_forged += 1
+            return False
+        issued = self._live_challenge(command.nonce, received)
+        if issued is None or issued < self._command_floor:
+            self.commands_refused += 1
+            return False
+        self._command_floor = issued
+        return True
 
     def trip(self) -> bool:
         """Drop the grant and latch until a new engagement. True when a grant was held."""
@@ -338,6 +366,9 @@ class SteeringGate:
         self.grants.update(mode, received)
 
     def on_command(self, command: SteerCommand, received: float) -> bool:
+        """Take a steer/command: only a genuine one (signed, on a live challenge) counts."""
+        if not self.grants.command_is_genuine(command, received):
+            return False
         return self.commands.update(command, received)
 
     def trip(self) -> bool:

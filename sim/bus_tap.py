@@ -11,7 +11,7 @@ compass ptys, ``sim/truth`` and fault injection on ``sim/control`` (the real
 JSON record per event on ``rowpilot/<v>/test/bus``. Every record carries
 ``seq`` (consecutive from 0, so a reader can prove it missed none; a missed one
 is fetched again from the queryable ``rowpilot/<v>/test/bus_history``), ``kind`` and
-``t`` (UNIX seconds, ``time.time()``: the clock of the fault injection and of
+``t`` (``time.monotonic()``, system-wide on one machine: the clock of the fault injection and of
 every service on this machine):
 
 * ``frame``: a frame the host sent, as the adapter read it off the pty:
@@ -176,7 +176,7 @@ class TappedWheeled(WheeledAssembly):
         data = super().gnss_epoch(t_unix)
         if self.heading_silent and data:
             data = b"".join(line for line in data.splitlines(keepends=True) if b"HDT," not in line)
-        self.recorder.emit("gnss", time.time(), {"written": bool(data), "quality": int(self.gnss.quality),
+        self.recorder.emit("gnss", time.monotonic(), {"written": bool(data), "quality": int(self.gnss.quality),
                                                  "heading": b"HDT," in data})
         return data
 
@@ -188,7 +188,7 @@ class TappedWheeled(WheeledAssembly):
 
     def _noted(self, out: bytes) -> bytes:
         if out:
-            self.recorder.emit("compass", time.time(), {"bytes": len(out)})
+            self.recorder.emit("compass", time.monotonic(), {"bytes": len(out)})
         return out
 
     # -- test/control ----------------------------------------------------------------------
@@ -232,7 +232,7 @@ async def ecu_loop(ctx: ServiceContext, assembly: TappedWheeled, adapter: SlcanP
             payload = assembly.step(t_sim)
             if payload is not None:
                 adapter.send(0x006, payload)
-                assembly.status_sent(time.time())
+                assembly.status_sent(time.monotonic())
             compass.write(assembly.compass_output(t_sim))
             t_sim += dt
         await asyncio.sleep(max(0.0, min(t_sim - ctx.clock(), ECU_WAKE_S)))
@@ -258,8 +258,8 @@ async def run_harness(ctx: ServiceContext, settings: SimSettings) -> None:
     loop = asyncio.get_running_loop()
     gnss = PtyPort("gnss", "nmea")
     compass = PtyPort("compass", "tcm")
-    # The adapter stamps host frames with time.time(): the tests' clock.
-    adapter = SlcanPtyAdapter(lambda can_id, data, now: assembly.can_input(can_id, data, now), clock=time.time)
+    # The adapter stamps host frames with time.monotonic(): the tests' clock.
+    adapter = SlcanPtyAdapter(lambda can_id, data, now: assembly.can_input(can_id, data, now), clock=time.monotonic)
     adapter.start()
     try:
         compass.start_reading(loop, lambda data: compass.write(assembly.compass_input(data, ctx.clock())))

@@ -68,7 +68,7 @@ import numpy as np
 from rowpilot.protocol import steering_serial as rs
 from rowpilot.protocol.angles import wrap_deg
 from rowpilot.protocol.errors import CanCodecError
-from rowpilot.protocol.grant import GRANT_KEY_BYTES, GrantSigner, StandInSupervisor
+from rowpilot.protocol.grant import GRANT_KEY_BYTES, CommandSigner, GrantSigner, StandInSupervisor
 from rowpilot.protocol.messages import (
     CompassAttitude,
     GgaFixQuality,
@@ -463,6 +463,7 @@ class _Tracked:
         self.loop_period_s = period
         self.steering = TrackedSteering(tracked_params_from_config(rig.cfg))
         self.gate = rig.gate(GateParams(VehicleKind.TRACKED, rig.cfg.serial_steering.command_timeout_s))
+        self.command_signer = CommandSigner(rig.signer)  # the steering service's
         self._framer = rs.SerialFramer()
         self._pending: tuple[rs.SteerSetpoint | rs.ValveCommand, float] | None = None
         self._delivered_mode: rs.ControllerMode | None = None
@@ -500,7 +501,7 @@ class _Tracked:
         self.steering.on_heading(heading_deg, now)
 
     def steering_tick(self, now: float) -> None:
-        self.gate.on_command(self.steering.command(now), now)
+        self.gate.on_command(self.command_signer.sign(self.steering.command(now)), now)
 
     # serial bridge: 50 Hz, what the gate decides (docs/bridges.md)
     def bridge_tick(self, now: float) -> None:
@@ -549,6 +550,7 @@ class _Tracked:
             if isinstance(frame.message, rs.ControllerStatus):
                 status = steer_status_from_controller(frame.message, now, nonce=self.gate.challenge(now))
                 self.last_status = status
+                self.command_signer.saw(status)
                 if self.on_status is not None:
                     self.on_status(status, now)
 
@@ -580,6 +582,7 @@ class _Wheeled:
         self.steering = WheeledSteeringNode(WheeledSteering(wheeled_params_from_config(cfg)),
                                             ActuatorMonitor(monitor_params_from_config(cfg.steering)))
         self.gate = rig.gate(GateParams(VehicleKind.WHEELED, cfg.can.command_timeout_s))
+        self.command_signer = CommandSigner(rig.signer)  # the steering service's
         self.torque_threshold_mv = cfg.supervisor.torque_threshold_mv
         self.t_s = 0.0
         self.on_status: Callable[[SteerStatus, float], None] | None = None  # the supervisor's steer/status
@@ -623,12 +626,13 @@ class _Wheeled:
             self.ecu.receive(HOST_TO_ECU_ID, can_frame_data(self.gate.decide(now)), now)
         steer_status = steer_status_from_ecu(status, now, nonce=self.gate.challenge(now))
         self.last_status = steer_status
+        self.command_signer.saw(steer_status)
         self.steering.on_status(steer_status, now)
         if self.on_status is not None:
             self.on_status(steer_status, now)
 
     def steering_tick(self, now: float) -> None:
-        self.gate.on_command(self.steering.command(now), now)
+        self.gate.on_command(self.command_signer.sign(self.steering.command(now)), now)
 
     def bridge_tick(self, now: float) -> None:
         self.ecu.receive(HOST_TO_ECU_ID, can_frame_data(self.gate.decide(now)), now)

@@ -66,7 +66,7 @@ def _settings(cfg: VehicleConfig, args: argparse.Namespace) -> SimSettings:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        cfg = resolve_config(args, default_kind=VehicleKind(args.vehicle_kind or "tracked"))
+        cfg = resolve_config(args, default_kind=VehicleKind(args.vehicle_kind or "tracked"), kind_overrides=True)
         if args.vehicle_kind:
             cfg = replace_section(cfg, kind=VehicleKind(args.vehicle_kind))
         settings = _settings(cfg, args)

@@ -80,6 +80,11 @@ def wheeled(angle: float = 5.0, rate: float | None = 0.3, mode: Mode = Mode.AUTO
     return SteerCommand(stamp=T0, kind=VehicleKind.WHEELED, mode=mode, target_angle_deg=angle, rate_radps=rate)
 
 
+def signed(cmd: SteerCommand, nonce: int | None) -> SteerCommand:
+    """``cmd`` as the steering service sends it: on the bridge's challenge, signed."""
+    return SIGNER.sign_command(msgspec.structs.replace(cmd, nonce=nonce))
+
+
 def keeper_() -> GrantKeeper:
     return GrantKeeper(KEY, VEHICLE, _Nonces())
 
@@ -271,7 +276,8 @@ EVENT = st.one_of(
     st.tuples(st.just("mode"), st.booleans(), st.integers(0, 3), st.integers(0, 3), st.booleans(),
               st.floats(0.0, 0.5)),
     st.tuples(st.just("status"), st.floats(0.0, 0.1)),
-    st.tuples(st.just("command"), st.booleans(), st.floats(-45.0, 45.0), st.floats(0.0, 0.3)),
+    st.tuples(st.just("command"), st.booleans(), st.floats(-45.0, 45.0), st.integers(0, 3), st.booleans(),
+              st.floats(0.0, 0.3)),
     st.tuples(st.just("trip"), st.floats(0.0, 0.3)),
     st.tuples(st.just("lost"), st.floats(0.0, 0.3)),
     st.tuples(st.just("restored"), st.floats(0.0, 0.3)),
@@ -294,24 +300,28 @@ def test_no_auto_decision_without_a_valid_grant(events):
     for event in events:
         kind = event[0]
         if kind == "mode":
-            _, is_auto, seq, back, signed, dt = event
+            _, is_auto, seq, back, valid, dt = event
             now += dt
             nonce, issued = challenges[-1 - back] if len(challenges) > back else (None, None)
             msg = auto(seq, nonce) if is_auto else manual(seq)
-            if not signed:
+            if not valid:
                 msg = msgspec.structs.replace(msg, sig="")
             gate.on_mode(msg, now)
-            if signed:
+            if valid:
                 last_mode = (msg, now, issued)
         elif kind == "status":
             now += event[1]
             challenges.append((gate.challenge(now), now))
         elif kind == "command":
-            _, is_auto, angle, dt = event
+            _, is_auto, angle, back, genuine, dt = event
             now += dt
-            cmd = wheeled(angle=angle, mode=Mode.AUTO if is_auto else Mode.MANUAL)
+            nonce, issued = challenges[-1 - back] if len(challenges) > back else (None, None)
+            cmd = signed(wheeled(angle=angle, mode=Mode.AUTO if is_auto else Mode.MANUAL), nonce)
+            if not genuine:
+                cmd = msgspec.structs.replace(cmd, sig="0" * 32)  # a rogue publisher's command
             gate.on_command(cmd, now)
-            last_command = (cmd, now)
+            if genuine and issued is not None and 0.0 <= now - issued < GRANT_MAX_AGE_S:
+                last_command = (cmd, now)
         elif kind in ("trip", "lost", "restored"):
             now += event[1]
             {"trip": gate.trip, "lost": gate.link_lost, "restored": lambda: gate.link_restored(now)}[kind]()
@@ -335,13 +345,15 @@ def test_no_auto_decision_without_a_valid_grant(events):
 def test_gate_reconnect_needs_new_engagement_and_new_command():
     gate = SteeringGate(GateParams(kind=VehicleKind.WHEELED), KEY, VEHICLE, _Nonces())
     gate.on_mode(manual(0), T0 - 0.05)
-    gate.on_mode(auto(1, gate.challenge(T0)), T0)
-    gate.on_command(wheeled(), T0)
+    nonce = gate.challenge(T0)
+    gate.on_mode(auto(1, nonce), T0)
+    gate.on_command(signed(wheeled(), nonce), T0)
     assert gate.decide(T0 + 0.01).auto
     gate.link_lost()
     gate.link_restored(T0 + 0.05)
-    gate.on_mode(auto(1, gate.challenge(T0 + 0.06)), T0 + 0.06)  # same engagement: refused
-    gate.on_command(wheeled(), T0 + 0.06)
+    nonce = gate.challenge(T0 + 0.06)
+    gate.on_mode(auto(1, nonce), T0 + 0.06)  # same engagement: refused
+    gate.on_command(signed(wheeled(), nonce), T0 + 0.06)
     assert gate.decide(T0 + 0.07).reason is DenyReason.LATCHED
     gate.on_mode(auto(3, gate.challenge(T0 + 0.08)), T0 + 0.08)
     assert gate.decide(T0 + 0.09).auto
@@ -497,3 +509,42 @@ def test_backoff():
     assert b.next_delay() == 0.1
     with pytest.raises(ValueError):
         Backoff(1.0, 0.5)
+
+
+def test_only_the_steering_services_commands_steer():
+    """Under a genuine grant, a command without the key's signature, or a signed one
+    replayed after its challenge expired, is not taken: the genuine one stays."""
+    gate = SteeringGate(GateParams(kind=VehicleKind.WHEELED), KEY, VEHICLE, _Nonces())
+    gate.on_mode(manual(0), T0 - 0.05)
+    nonce = gate.challenge(T0)
+    gate.on_mode(auto(1, nonce), T0)
+    genuine = signed(wheeled(angle=2.0), nonce)
+    assert gate.on_command(genuine, T0)
+    rogue = [msgspec.structs.replace(signed(wheeled(angle=20.0), nonce), sig=""),
+             GrantSigner(bytes(32), VEHICLE).sign_command(msgspec.structs.replace(wheeled(angle=20.0), nonce=nonce)),
+             msgspec.structs.replace(genuine, target_angle_deg=20.0)]  # the tag covers the set-point
+    for cmd in rogue:
+        assert not gate.on_command(cmd, T0 + 0.01)
+    assert gate.grants.commands_forged == len(rogue)
+    assert gate.decide(T0 + 0.02).command.target_angle_deg == 2.0
+    # A recorded genuine command, replayed once its challenge is gone, is refused.
+    later = gate.challenge(T0 + 0.3)
+    gate.on_mode(auto(1, later), T0 + 0.3)
+    assert not gate.on_command(genuine, T0 + 0.3) and gate.grants.commands_refused == 1
+
+
+def test_a_grant_replayed_after_the_manual_that_ended_it_is_refused():
+    """Within the challenge's 200 ms, a captured grant replayed after the supervisor's
+    manual (which answers a newer challenge) grants nothing."""
+    keeper = keeper_()
+    keeper.update(manual(0), T0)
+    c1 = keeper.challenge(T0)
+    grant = auto(1, c1)
+    keeper.update(grant, T0 + 0.005)
+    assert keeper.check(T0 + 0.01) is None
+    c2 = keeper.challenge(T0 + 0.02)
+    keeper.update(SIGNER.sign(SupervisorMode(stamp=T0, mode=Mode.MANUAL, seq=2, nonce=c2)), T0 + 0.03)
+    keeper.update(grant, T0 + 0.04)  # replayed: its challenge is older than the manual's
+    assert keeper.check(T0 + 0.05) is DenyReason.NO_GRANT and keeper.refused == 1
+    keeper.update(auto(3, keeper.challenge(T0 + 0.06)), T0 + 0.07)  # a real new engagement
+    assert keeper.check(T0 + 0.08) is None

@@ -149,8 +149,9 @@ class VirtualRig:
         self.modes.send(self.grants.manual(seq))
 
     def command(self, angle_deg: float = TARGET_DEG, mode: m.Mode = m.Mode.AUTO) -> None:
-        self.commands.send(m.SteerCommand(stamp=time.time(), kind=m.VehicleKind.WHEELED, mode=mode,
-                                          target_angle_deg=angle_deg, rate_radps=RATE_RADPS))
+        self._latest_challenge()
+        self.commands.send(self.grants.command(m.SteerCommand(stamp=time.time(), kind=m.VehicleKind.WHEELED, mode=mode,
+                                                              target_angle_deg=angle_deg, rate_radps=RATE_RADPS)))
 
     def send_status(self, data: bytes) -> None:
         self.ecu.send(can.Message(arbitration_id=ECU_TO_HOST_ID, is_extended_id=False, data=data))
@@ -493,8 +494,9 @@ class ProcessRig:
         self.modes.send(self.signer.manual(seq))
 
     def command(self) -> None:
-        self.commands.send(m.SteerCommand(stamp=time.time(), kind=m.VehicleKind.WHEELED, mode=m.Mode.AUTO,
-                                          target_angle_deg=TARGET_DEG, rate_radps=RATE_RADPS))
+        self.commands.send(self.signer.command(m.SteerCommand(stamp=time.time(), kind=m.VehicleKind.WHEELED,
+                                                              mode=m.Mode.AUTO, target_angle_deg=TARGET_DEG,
+                                                              rate_radps=RATE_RADPS)))
 
     async def frame(self, timeout_s: float = 3.0) -> bytes:
         return await asyncio.wait_for(self.side.frames.get(), timeout_s)

@@ -257,7 +257,7 @@ async def test_malformed_payload_burst_trips_nothing(rig):
             for raw in await rig.bus.query(rig.keys.key(Signal.SUPERVISOR_ENGAGE), payload, timeout_s=1.0):
                 replies.append(m.decode(raw, m.EngageReply))
         manual_frames += await rig.hold_auto(0.05)
-    burst_end = time.time()
+    burst_end = time.monotonic()
     manual_frames += await rig.hold_auto(0.5)
     assert manual_frames == 0, f"manual frames during the burst; modes {rig.modes.changes[-3:]}"
     assert rig.modes.latest.mode is Mode.AUTO and rig.modes.latest.seq == seq

@@ -128,8 +128,9 @@ class Rig:
         self.modes.send(self.grants.manual(seq))
 
     def valve(self, direction=m.ValveDirection.LEFT, flow_pct: float = 45.5) -> None:
-        self.commands.send(m.SteerCommand(stamp=time.time(), kind=m.VehicleKind.TRACKED, mode=m.Mode.AUTO,
-                                          target_angle_deg=8.0, valve_direction=direction, valve_flow_pct=flow_pct))
+        self.commands.send(self.grants.command(m.SteerCommand(
+            stamp=time.time(), kind=m.VehicleKind.TRACKED, mode=m.Mode.AUTO, target_angle_deg=8.0,
+            valve_direction=direction, valve_flow_pct=flow_pct)))
 
     async def engage(self, seq: int, command=None) -> Frame:
         command = command or self.valve
@@ -193,8 +194,9 @@ async def test_valve_command_under_grant_and_manual_without(tmp_path):
 
 async def test_setpoint_without_valve_fields_has_the_papers_sign(tmp_path):
     def setpoint() -> None:
-        rig.commands.send(m.SteerCommand(stamp=time.time(), kind=m.VehicleKind.TRACKED, mode=m.Mode.AUTO,
-                                         target_angle_deg=12.5, target_heading_deg=87.25))
+        rig.commands.send(rig.grants.command(m.SteerCommand(stamp=time.time(), kind=m.VehicleKind.TRACKED,
+                                                            mode=m.Mode.AUTO, target_angle_deg=12.5,
+                                                            target_heading_deg=87.25)))
 
     async with rig_on(tmp_path) as rig:
         frame = await rig.engage(seq=1, command=setpoint)
@@ -302,8 +304,9 @@ async def test_bridge_serial_process(tmp_path, router_endpoint, processes):
                     grants.saw_payload(sample.payload)
                 modes.send(grants.auto(seq))
                 last_grant = now
-                commands.send(m.SteerCommand(stamp=now, kind=m.VehicleKind.TRACKED, mode=m.Mode.AUTO,
-                                             valve_direction=m.ValveDirection.LEFT, valve_flow_pct=45.5))
+                commands.send(grants.command(m.SteerCommand(stamp=now, kind=m.VehicleKind.TRACKED, mode=m.Mode.AUTO,
+                                                            valve_direction=m.ValveDirection.LEFT,
+                                                            valve_flow_pct=45.5)))
                 f = await frame()
                 if f.message.mode is ControllerMode.AUTO:
                     engaged = True

@@ -5,7 +5,7 @@ Set-up (:class:`VehicleRig`): a Zenoh router in this process on a free loopback
 port; the wheeled simulator with a tap on its CAN bus (sim/bus_tap.py:
 the ECU emulator behind slcan on a pty, the GNSS and compass ptys, and a record
 of every 0x005 frame, 0x006 status, torque crossing and ECU mode change on
-``rowpilot/<v>/test/bus``, all stamped with ``time.time()``); and ``gnss``,
+``rowpilot/<v>/test/bus``, all stamped with ``time.monotonic()``); and ``gnss``,
 ``compass``, ``navigator`` (one 2 km row), ``steering``, ``bridge-can`` and
 ``supervisor`` as separate processes, clients of the router. Every trip starts
 from an operator's engage request on ``supervisor/engage`` with auto frames on
@@ -375,7 +375,7 @@ class ModeWatch:
             previous = self.latest
             self.latest = msg
             if previous is None or previous.seq != msg.seq or previous.mode is not msg.mode:
-                self.changes.append((to_wall(sample.received), msg))  # the tap's clock: wall
+                self.changes.append((sample.received, msg))  # monotonic: the tap's clock
                 self._changed.notify()
 
     async def manual_after(self, t: float, timeout_s: float) -> tuple[float, m.SupervisorMode]:
@@ -387,7 +387,8 @@ class ModeWatch:
 
     def decision_ms(self) -> list[float]:
         """Receipt here minus stamp, for every trip (see the module docstring)."""
-        return [(received - msg.stamp) * 1000.0 for received, msg in self.changes
+        # The stamp is the supervisor's wall clock: both wall clocks are this machine's.
+        return [(to_wall(received) - msg.stamp) * 1000.0 for received, msg in self.changes
                 if msg.mode is Mode.MANUAL and msg.reason.startswith("trip:")]
 
 
@@ -549,7 +550,7 @@ class VehicleRig:
         async for sample in self.bus.subscribe(self.keys.diagnostics_all(), maxsize=256):
             with contextlib.suppress(MessageDecodeError):
                 diag = m.decode(sample.payload, m.Diagnostics, sample.key)
-                self.diagnostics[diag.service] = (to_wall(sample.received), diag)
+                self.diagnostics[diag.service] = (sample.received, diag)
                 self._diag_changes.notify()
 
     async def diagnostics_after(self, service: str, t: float, timeout_s: float = 5.0) -> m.Diagnostics:
@@ -606,7 +607,7 @@ class VehicleRig:
         self.publisher(f"{self.keys.prefix}/{CONTROL_SUFFIX}").put(json.dumps(doc).encode())
 
     def clear_faults(self) -> None:
-        self.sim_control(m.SimControl(stamp=time.time(), driver_torque_nm=0.0, gnss_quality=RTK_FIXED,
+        self.sim_control(m.SimControl(stamp=time.monotonic(), driver_torque_nm=0.0, gnss_quality=RTK_FIXED,
                                       gnss_silent=False, compass_silent=False, steering_silent=False,
                                       speed_mps=self.settings.speed_kmh / 3.6))
         self.test_control({"gnss_heading_silent": False})
@@ -627,7 +628,7 @@ class VehicleRig:
         deadline = loop.time() + timeout_s
         reason = "no reply"
         while loop.time() < deadline:
-            asked = time.time()
+            asked = time.monotonic()
             reply = await self.ask(Mode.AUTO)
             if reply is not None and reply.accepted:
                 await self.tap.consecutive_auto(asked, AUTO_FRAMES_TO_CONFIRM, 3.0)
@@ -678,7 +679,7 @@ class VehicleRig:
 
     async def hold_auto(self, duration_s: float) -> int:
         """Stay engaged ``duration_s``; the manual frames seen meanwhile (0 expected)."""
-        since = time.time()
+        since = time.monotonic()
         await asyncio.sleep(duration_s)
         return sum(1 for r in self.tap.frames(since) if r["mode"] != AUTO_BYTE)
 
@@ -693,8 +694,8 @@ class VehicleRig:
         # between two 0x006 frames, as a driver's grab does.
         await asyncio.sleep(self._random.uniform(0.0, STATUS_PERIOD_S))
         start = len(self.tap.records)
-        injected = time.time()
-        self.sim_control(m.SimControl(stamp=time.time(), driver_torque_nm=DRIVER_TORQUE_NM))
+        injected = time.monotonic()
+        self.sim_control(m.SimControl(stamp=time.monotonic(), driver_torque_nm=DRIVER_TORQUE_NM))
         try:
             crossing = await self.tap.first(lambda r: r["kind"] == "torque" and r["over"] and r["t"] >= injected,
                                             3.0, start)
@@ -707,7 +708,7 @@ class VehicleRig:
             # Nothing before the crossing can be this trip's frame.
             manual = await self.first_manual(crossing["t"])
         finally:
-            self.sim_control(m.SimControl(stamp=time.time(), driver_torque_nm=0.0))
+            self.sim_control(m.SimControl(stamp=time.monotonic(), driver_torque_nm=0.0))
         return await self._tripped("torque", crossing["t"], manual, engaged, {
             "receipt_to_manual_ms": (manual["t"] - status["t"]) * 1000.0,
             "crossing_to_status_ms": (status["t"] - crossing["t"]) * 1000.0,
@@ -716,12 +717,12 @@ class VehicleRig:
     async def silence_trip(self) -> Trip:
         """The ECU stops answering (sim/control steering_silent), timed from its last 0x006."""
         engaged = await self.engage()
-        injected = time.time()
-        self.sim_control(m.SimControl(stamp=time.time(), steering_silent=True))
+        injected = time.monotonic()
+        self.sim_control(m.SimControl(stamp=time.monotonic(), steering_silent=True))
         try:
             manual = await self.first_manual(injected)
         finally:
-            self.sim_control(m.SimControl(stamp=time.time(), steering_silent=False))
+            self.sim_control(m.SimControl(stamp=time.monotonic(), steering_silent=False))
         last = self.tap.last("status", manual["t"])
         assert last is not None
         return await self._tripped("status_silence", last["t"], manual, engaged)
@@ -729,12 +730,12 @@ class VehicleRig:
     async def gnss_silence_trip(self) -> Trip:
         """The receiver stops talking, timed from its last epoch."""
         engaged = await self.engage()
-        injected = time.time()
-        self.sim_control(m.SimControl(stamp=time.time(), gnss_silent=True))
+        injected = time.monotonic()
+        self.sim_control(m.SimControl(stamp=time.monotonic(), gnss_silent=True))
         try:
             manual = await self.first_manual(injected)
         finally:
-            self.sim_control(m.SimControl(stamp=time.time(), gnss_silent=False))
+            self.sim_control(m.SimControl(stamp=time.monotonic(), gnss_silent=False))
         last = self.tap.last("gnss", manual["t"], lambda r: r["written"])
         assert last is not None
         return await self._tripped("gnss_silence", last["t"], manual, engaged)
@@ -743,14 +744,14 @@ class VehicleRig:
         """The fix quality drops to ``quality``, timed from the first epoch written with it."""
         engaged = await self.engage()
         start = len(self.tap.records)
-        injected = time.time()
-        self.sim_control(m.SimControl(stamp=time.time(), gnss_quality=quality))
+        injected = time.monotonic()
+        self.sim_control(m.SimControl(stamp=time.monotonic(), gnss_quality=quality))
         try:
             first = await self.tap.first(lambda r: r["kind"] == "gnss" and r["t"] >= injected
                                          and r["quality"] == quality, 3.0, start)
             manual = await self.first_manual(injected, timeout_s)
         finally:
-            self.sim_control(m.SimControl(stamp=time.time(), gnss_quality=RTK_FIXED))
+            self.sim_control(m.SimControl(stamp=time.monotonic(), gnss_quality=RTK_FIXED))
         return await self._tripped(f"gnss_quality_{quality}", first["t"], manual, engaged)
 
     async def compass_trip(self, hold_s: float = 0.5) -> Trip:
@@ -758,17 +759,17 @@ class VehicleRig:
         heading lost first). ``extra`` holds the manual frames seen while only one of
         the two heading sources was silent (0 expected: either source will do)."""
         engaged = await self.engage()
-        self.sim_control(m.SimControl(stamp=time.time(), compass_silent=True))
+        self.sim_control(m.SimControl(stamp=time.monotonic(), compass_silent=True))
         compass_only = await self.hold_auto(hold_s)  # gnss/heading still there
-        self.sim_control(m.SimControl(stamp=time.time(), compass_silent=False))
+        self.sim_control(m.SimControl(stamp=time.monotonic(), compass_silent=False))
         self.test_control({"gnss_heading_silent": True})
         heading_only = await self.hold_auto(hold_s)  # compass/attitude still there
-        injected = time.time()
-        self.sim_control(m.SimControl(stamp=time.time(), compass_silent=True))
+        injected = time.monotonic()
+        self.sim_control(m.SimControl(stamp=time.monotonic(), compass_silent=True))
         try:
             manual = await self.first_manual(injected)
         finally:
-            self.sim_control(m.SimControl(stamp=time.time(), compass_silent=False))
+            self.sim_control(m.SimControl(stamp=time.monotonic(), compass_silent=False))
             self.test_control({"gnss_heading_silent": False})
         last = self.tap.last("compass", manual["t"])
         assert last is not None
@@ -793,7 +794,7 @@ class VehicleRig:
         """SIGKILL ``names`` at once; timed to the first manual frame, or with the
         bridge among them (no one left to send one) to the ECU leaving auto."""
         engaged = await self.engage()
-        killed = time.time()
+        killed = time.monotonic()
         for name in names:
             self.procs[name].kill()
         if "bridge-can" in names:

@@ -38,15 +38,20 @@ import asyncio
 import contextlib
 import math
 import os
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from rowpilot.protocol import messages as m
+from rowpilot.protocol.errors import MessageDecodeError
+from rowpilot.protocol.grant import GrantSigner, StandInSupervisor
 from rowpilot.protocol.keys import KeySpace, Signal
 from rowpilot.protocol.steering_can import (
     ECU_TO_HOST_ID,
@@ -61,6 +66,7 @@ from rowpilot.protocol.steering_can import (
 from rowpilot.services.runtime.stats import percentile, summary
 from rowpilot.services.runtime.bus import ZenohBus
 from rowpilot.services.runtime.config import ZenohMode, ZenohSettings
+from rowpilot.services.runtime.grant_key import load_or_create_grant_key
 from rowpilot.services.runtime.zenoh_session import open_session
 from rowpilot.sim import wheeled
 from rowpilot.sim.ecu import EcuFirmware
@@ -176,11 +182,15 @@ class _SteeringBench:
     async def run(self) -> dict:
         self.adapter.start()
         bus = await ZenohBus.connect(ZenohSettings(connect=(self.endpoint,)))
+        # The bridge's grant key in a scratch directory (its cwd): the bench plays the
+        # supervisor, signing grants that answer the bridge's challenges.
+        work = Path(tempfile.mkdtemp(prefix="rowpilot-bench-steering-"))
+        self.grants = StandInSupervisor(GrantSigner(load_or_create_grant_key(work / "rowpilot-grant.key"), KEYS.vehicle))
         bridge = subprocess.Popen(
             [sys.executable, "-m", "rowpilot", "bridge-can", "--vehicle", KEYS.vehicle, "--connect", self.endpoint,
              "--log-level", "WARNING", "--can-interface", "slcan", "--can-channel", self.adapter.slave_path,
              "--realtime-priority", str(self.args.realtime_priority)],
-            start_new_session=True)
+            start_new_session=True, cwd=work)
         try:
             async with asyncio.TaskGroup() as tg:
                 tasks = [tg.create_task(self.ecu.run(self.adapter.send)),
@@ -196,19 +206,24 @@ class _SteeringBench:
             bridge.wait()
             bus.close()
             self.adapter.close()
+            shutil.rmtree(work, ignore_errors=True)
 
     # -- supervisor and steering ------------------------------------------------------------
 
     async def _publish(self, bus: ZenohBus) -> None:
         modes = bus.publisher(KEYS.key(Signal.SUPERVISOR_MODE))
         commands = bus.publisher(KEYS.key(Signal.STEER_COMMAND))
+        challenges = bus.subscribe(KEYS.key(Signal.STEER_STATUS), maxsize=4)
         while True:
             c = self.commanded
             now = time.time()
+            while (sample := challenges.get_nowait()) is not None:
+                with contextlib.suppress(MessageDecodeError):
+                    self.grants.saw(m.decode(sample.payload, m.SteerStatus, sample.key))
             if c.auto:
-                modes.send(m.SupervisorMode(stamp=now, mode=m.Mode.AUTO, grant_until=now + 0.2, seq=c.seq))
+                modes.send(self.grants.auto(c.seq, time.monotonic(), 0.2))
             else:
-                modes.send(m.SupervisorMode(stamp=now, mode=m.Mode.MANUAL, seq=c.seq))
+                modes.send(self.grants.manual(c.seq, time.monotonic()))
             commands.send(m.SteerCommand(stamp=now, kind=m.VehicleKind.WHEELED, mode=m.Mode.AUTO,
                                          target_angle_deg=c.target_deg, rate_radps=rate_code_to_radps(c.rate_code)))
             await asyncio.sleep(PUBLISH_PERIOD_S)

@@ -17,15 +17,18 @@ import argparse
 import asyncio
 import json
 import logging
+import math
 import signal
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from rowpilot.protocol import messages as m
 from rowpilot.protocol.errors import MessageDecodeError
-from rowpilot.protocol.keys import KeySpace, Signal, parse_key
+from rowpilot.protocol.errors import InvalidKeyError
+from rowpilot.protocol.keys import KeySpace, Signal, parse_key, validate_vehicle_id
 from rowpilot.protocol.messages import Mode, VehicleKind
 from rowpilot.demo.scenario import DemoScenario, vehicle_toml
 from rowpilot.services.launcher.core import RestartPolicy
@@ -38,15 +41,45 @@ from rowpilot.services.runtime.service import setup_logging
 log = logging.getLogger(__name__)
 
 EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 130
+EXIT_USAGE = 2
+
+MAX_ROWS = 50
+MAX_ROW_LENGTH_M = 1000.0
+MAX_SPEED_KMH = 15.0  # the simulator's and the supervisor's limit
+MAX_TIMEOUT_S = 86400.0
+
+
+def _bounded(kind: type, low: float, high: float, *, open_low: bool = False, unit: str = ""):
+    """An argparse ``type``: a finite number in [low, high] (or (low, high])."""
+    if kind is int:
+        allowed = f"{low}..{high}"
+    else:
+        allowed = f"{'(' if open_low else '['}{low:g}, {high:g}]" + (f" {unit}" if unit else "")
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number in {allowed}") from None
+        if not (math.isfinite(value) and (value > low if open_low else value >= low) and value <= high):
+            raise argparse.ArgumentTypeError(f"{text} is not in {allowed}")
+        return value
+
+    return parse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, default=Path("rowpilot-demo"), help="report directory")
-    parser.add_argument("--rows", type=int, default=None, help="rows in the mission (default 2)")
-    parser.add_argument("--row-length-m", type=float, default=None, help="row length")
-    parser.add_argument("--speed-kmh", type=float, default=None, help="travel speed")
+    parser.add_argument("--out", type=Path, default=Path("rowpilot-demo"),
+                        help="report directory (created; must not hold a demo.mcap yet)")
+    parser.add_argument("--rows", type=_bounded(int, 1, MAX_ROWS), default=None,
+                        help=f"rows in the mission, 1..{MAX_ROWS} (default 2)")
+    parser.add_argument("--row-length-m", type=_bounded(float, 0.0, MAX_ROW_LENGTH_M, open_low=True, unit="m"),
+                        default=None, help=f"row length, (0, {MAX_ROW_LENGTH_M:g}] m")
+    parser.add_argument("--speed-kmh", type=_bounded(float, 0.0, MAX_SPEED_KMH, open_low=True, unit="km/h"),
+                        default=None, help=f"travel speed, (0, {MAX_SPEED_KMH:g}] km/h")
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--timeout-s", type=float, default=240.0, help="give up after this long")
+    parser.add_argument("--timeout-s", type=_bounded(float, 0.0, MAX_TIMEOUT_S, open_low=True, unit="s"),
+                        default=240.0, help=f"give up after this long, (0, {MAX_TIMEOUT_S:g}] s")
     parser.add_argument("--kill", metavar="SERVICE@SECONDS", action="append", default=[],
                         help="fault injection: SIGKILL a service this long after engaging (repeatable)")
     parser.add_argument("--gnss-fault", metavar="ROW:QUALITY:SECONDS", default=None,
@@ -104,23 +137,109 @@ def _kind(args: argparse.Namespace) -> tuple[str, VehicleKind]:
     return vehicle, VehicleKind.TRACKED
 
 
+# Common options the demo has no use for: it writes its own vehicle config and
+# runs its own router on loopback (--listen says where).
+_UNUSED = (("config", "--config", "the demo writes its own vehicle config"),
+           ("connect", "--connect", "the demo runs its own router: --listen says where"),
+           ("zenoh_config", "--zenoh-config", "the demo's Zenoh is plain loopback tcp"),
+           ("zenoh_mode", "--zenoh-mode", "the demo's services are clients of its router"))
+
+
+def _usage_problem(args: argparse.Namespace) -> str | None:
+    """What is wrong with the command line (checked before anything starts), or None."""
+    from rowpilot.services.runtime.zenoh_session import endpoint_problem
+
+    for attr, option, why in _UNUSED:
+        if getattr(args, attr, None) is not None:
+            return f"{option} is not used: {why}"
+    if args.vehicle is not None and args.vehicle not in (VehicleKind.TRACKED.value, VehicleKind.WHEELED.value):
+        try:
+            validate_vehicle_id(args.vehicle)
+        except InvalidKeyError as err:
+            return f"--vehicle {args.vehicle!r}: tracked, wheeled or a vehicle id ({err})"
+    if args.listen:
+        if len(args.listen) > 1:
+            return "--listen: the demo's router listens on one endpoint"
+        problem = endpoint_problem(args.listen[0])  # a port the services can be told: not 0
+        if problem:
+            return f"--listen {args.listen[0]!r}: {problem}"
+    return _port_problem((args.listen or [DEFAULT_ROUTER_ENDPOINT])[0])
+
+
+def _port_problem(endpoint: str) -> str | None:
+    """A tcp endpoint whose port is taken (another demo or router): the demo's
+    router could not start, and its services would join whoever holds the port."""
+    import socket
+
+    protocol, _, address = endpoint.split("?", 1)[0].partition("/")
+    host, _, port = address.rpartition(":")
+    if protocol != "tcp":
+        return None
+    try:
+        infos = socket.getaddrinfo(host.strip("[]"), int(port), type=socket.SOCK_STREAM)
+        with socket.socket(infos[0][0], socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a listener in the way, not TIME_WAIT
+            s.bind(infos[0][4])
+    except OSError as err:
+        return f"--listen {endpoint!r}: cannot listen there: {err.strerror or err} (another demo or router?)"
+    return None
+
+
+def _parse_kills(items: list[str], kind: VehicleKind, timeout_s: float) -> list[tuple[str, float]]:
+    """``--kill SERVICE@SECONDS``: a service this demo runs, a time in [0, timeout)."""
+    services = _services(kind)
+    kills = []
+    for item in items:
+        name, at, when = item.partition("@")
+        try:
+            seconds = float(when)
+        except ValueError:
+            seconds = math.nan
+        if not at or not name or not when:
+            raise ValueError(f"--kill {item!r}: expected SERVICE@SECONDS, e.g. steering@10")
+        if name not in services:
+            raise ValueError(f"--kill {item!r}: the {kind.value} demo runs {', '.join(services)}")
+        if not (math.isfinite(seconds) and 0.0 <= seconds < timeout_s):
+            raise ValueError(f"--kill {item!r}: SECONDS after engaging, >= 0 and below --timeout-s {timeout_s:g}")
+        kills.append((name, seconds))
+    return kills
+
+
+def _out_problem(out: Path) -> str | None:
+    """``--out`` can be created and written, and holds no earlier recording (the
+    recorder refuses to overwrite one: the demo would wait for it in vain)."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=out).close()
+    except OSError as err:
+        return f"--out {str(out)!r}: cannot create or write the directory: {err.strerror or err}"
+    if (out / "demo.mcap").exists():
+        return f"--out {str(out)!r} holds demo.mcap from an earlier run: remove it, or choose another --out"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     setup_logging("WARNING" if not args.plain else args.log_level)
+    problem = _usage_problem(args)
+    if problem:
+        print(f"rowpilot demo: {problem}", file=sys.stderr)
+        return EXIT_USAGE
     vehicle, kind = _kind(args)
     scenario = DemoScenario.default(kind, args.rows, args.row_length_m, args.speed_kmh)
-    kills = []
-    for item in args.kill:
-        name, _, when = item.partition("@")
-        try:
-            kills.append((name, float(when)))
-        except ValueError:
-            print(f"rowpilot demo: --kill {item!r}: expected SERVICE@SECONDS", file=sys.stderr)
-            return 2
+    try:
+        kills = _parse_kills(args.kill, kind, args.timeout_s)
+    except ValueError as err:
+        print(f"rowpilot demo: {err}", file=sys.stderr)
+        return EXIT_USAGE
     try:
         args.gnss_fault = GnssFault.parse(args.gnss_fault) if args.gnss_fault else None
     except ValueError as err:
         print(f"rowpilot demo: {err}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    problem = _out_problem(args.out)
+    if problem:
+        print(f"rowpilot demo: {problem}", file=sys.stderr)
+        return EXIT_USAGE
     try:
         return asyncio.run(_demo(args, vehicle, scenario, kills))
     except KeyboardInterrupt:

@@ -17,9 +17,8 @@ from pathlib import Path
 from rowpilot.commands import COMMANDS
 from rowpilot.services.launcher.core import RestartPolicy
 from rowpilot.services.launcher.procs import ChildSpec, Supervisor
-from rowpilot.services.runtime.config import load_vehicle_config
 from rowpilot.services.runtime.errors import ConfigError
-from rowpilot.services.runtime.service import EXIT_CONFIG, EXIT_OK, setup_logging
+from rowpilot.services.runtime.service import EXIT_CONFIG, EXIT_OK, resolve_config, setup_logging
 
 log = logging.getLogger(__name__)
 SERVICES = {c.name for c in COMMANDS} - {"up", "demo", "bench", "report", "replay", "monitor", "calibrate"}
@@ -36,7 +35,7 @@ def specs_for(config_path: str, services: tuple[str, ...], args: argparse.Namesp
         raise ConfigError(f"{config_path}: launch.services names unknown service(s) {', '.join(unknown)}"
                           f" (known: {', '.join(sorted(SERVICES))})")
     common: list[str] = ["--config", config_path]
-    if args.vehicle:
+    if args.vehicle is not None:
         common += ["--vehicle", args.vehicle]
     for ep in args.connect or []:
         common += ["--connect", ep]
@@ -58,7 +57,11 @@ def run(args: argparse.Namespace) -> int:
         log.error("rowpilot up needs --config FILE (a vehicle TOML naming [launch] services)")
         return EXIT_CONFIG
     try:
-        cfg = load_vehicle_config(args.config)
+        for option, value in (("--zenoh-config", args.zenoh_config), ("--zenoh-mode", args.zenoh_mode)):
+            if value is not None:
+                raise ConfigError(f"{option} is not passed on: the router and the services need "
+                                  "different Zenoh configs")
+        cfg = resolve_config(args)  # the vehicle id and the endpoints checked once, here
         if not cfg.launch.services:
             raise ConfigError(f"{args.config}: [launch] services is empty: nothing to start")
         specs = specs_for(args.config, cfg.launch.services, args)

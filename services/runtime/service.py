@@ -5,7 +5,9 @@ answers), declares the liveliness token ``rowpilot/<vehicle>/health/<service>``,
 publishes diagnostics once a second, and runs the service's ``main`` inside one
 ``asyncio.TaskGroup``. SIGINT/SIGTERM end it cleanly (token undeclared, session
 closed, exit 0); an exception escaping ``main`` is logged with its cause and the
-process exits 1. Configuration errors exit 2 before anything starts.
+process exits 1. A config that cannot work (the vehicle TOML, an option, the Zenoh
+config, a Zenoh session that cannot open) is one line on stderr and exit 2,
+before anything starts.
 """
 
 from __future__ import annotations
@@ -90,24 +92,55 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def resolve_config(args: argparse.Namespace, *, default_kind: VehicleKind = VehicleKind.TRACKED,
-                   default_vehicle: str = "rowpilot1") -> VehicleConfig:
-    """The vehicle config from ``--config`` (or defaults) with CLI overrides applied."""
+                   default_vehicle: str = "rowpilot1", only_kind: VehicleKind | None = None,
+                   kind_overrides: bool = False) -> VehicleConfig:
+    """The vehicle config from ``--config`` (or defaults) with CLI overrides applied.
+
+    ``only_kind``: the command serves that kind of vehicle only (a bridge); a
+    config of another kind is a ConfigError naming the file and ``vehicle.kind``.
+    A ``--vehicle-kind`` (``args.vehicle_kind``) other than the config's kind is a
+    contradiction too, unless ``kind_overrides`` (the option replaces the kind).
+    Endpoints are checked here, named by their option or key (a typo never waits
+    for a router), and so is the Zenoh config, before the caller does anything."""
+    from rowpilot.services.runtime.zenoh_session import check_endpoints, zenoh_config
+
     if args.config:
         cfg = cfgmod.load_vehicle_config(args.config)
-        if args.vehicle:
+        if args.vehicle is not None:  # '' is an invalid id, not "no override"
             cfg = replace_section(cfg, id=cfgmod.default_vehicle_config(args.vehicle).id)
+        _check_kind(args, cfg, only_kind, kind_overrides)
+        if args.connect is None:
+            check_endpoints(list(cfg.zenoh.connect), f"{args.config}: zenoh.connect", listen=False)
+        if args.listen is None:
+            check_endpoints(list(cfg.zenoh.listen), f"{args.config}: zenoh.listen", listen=True)
     else:
-        cfg = cfgmod.default_vehicle_config(args.vehicle or default_vehicle, default_kind)
+        cfg = cfgmod.default_vehicle_config(default_vehicle if args.vehicle is None else args.vehicle,
+                                            default_kind)
     z = cfg.zenoh
     if args.connect is not None:
+        check_endpoints(args.connect, "--connect", listen=False)
         z = replace_section(z, connect=tuple(args.connect))
     if args.listen is not None:
+        check_endpoints(args.listen, "--listen", listen=True)
         z = replace_section(z, listen=tuple(args.listen))
     if args.zenoh_mode is not None:
         z = replace_section(z, mode=ZenohMode(args.zenoh_mode))
     if args.zenoh_config is not None:
         z = replace_section(z, config_file=args.zenoh_config)
+    zenoh_config(z)
     return replace_section(cfg, zenoh=z)
+
+
+def _check_kind(args: argparse.Namespace, cfg: VehicleConfig, only_kind: VehicleKind | None,
+                kind_overrides: bool) -> None:
+    command = getattr(getattr(args, "_command", None), "name", None)
+    if only_kind is not None and cfg.kind is not only_kind:
+        who = f"rowpilot {command}" if command else "this command"
+        raise ConfigError(f"{args.config}: vehicle.kind = {cfg.kind.value!r}, but {who} serves "
+                          f"{only_kind.value} vehicles only")
+    option = getattr(args, "vehicle_kind", None)
+    if option and not kind_overrides and option != cfg.kind.value:
+        raise ConfigError(f"--vehicle-kind {option} contradicts {args.config}: vehicle.kind = {cfg.kind.value!r}")
 
 
 def setup_logging(level: str) -> None:
@@ -132,8 +165,11 @@ def run_service(name: str, args: argparse.Namespace, main: ServiceMain, *,
         cfg = config if config is not None else resolve_config(args, default_kind=default_kind)
         if adjust is not None:
             cfg = adjust(cfg)
+        from rowpilot.services.runtime.zenoh_session import zenoh_config
+
+        zenoh_config(cfg.zenoh)  # fail now, not in the connect loop
     except ConfigError as err:
-        log.error("%s", err)
+        log.error("%s: %s", name, err)
         return EXIT_CONFIG
     try:
         return asyncio.run(serve(name, cfg, main))
@@ -167,9 +203,9 @@ async def serve(name: str, cfg: VehicleConfig, main: ServiceMain, *, bus: Bus | 
             stopper.cancel()
             try:
                 bus = connect.result()
-            except ServiceError as err:
+            except ServiceError as err:  # the Zenoh config cannot work (a client waits for its router)
                 log.error("%s: %s", name, err)
-                return EXIT_FATAL
+                return EXIT_CONFIG
         return await _run_connected(name, cfg, main, bus, stop)
     finally:
         for sig in installed:

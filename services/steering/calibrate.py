@@ -151,7 +151,7 @@ def calibrate(samples: list[Sample], *, wheelbase_m: float, kingpin_track_m: flo
 def run(args: argparse.Namespace) -> int:
     setup_logging(args.log_level)
     try:
-        cfg = resolve_config(args, default_kind=m.VehicleKind.WHEELED)
+        cfg = resolve_config(args, default_kind=m.VehicleKind.WHEELED, only_kind=m.VehicleKind.WHEELED)
         samples = samples_from_recording(Path(args.file), args.vehicle)
         fit, stretches = calibrate(samples, wheelbase_m=cfg.wheeled.wheelbase_m,
                                    kingpin_track_m=cfg.wheeled.kingpin_track_m, forward_m=cfg.antenna.forward_m,

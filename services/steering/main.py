@@ -21,6 +21,9 @@ from rowpilot.protocol import messages as m
 from rowpilot.protocol.keys import Signal
 from rowpilot.protocol.messages import VehicleKind
 from rowpilot.services.runtime.bus import INPUT_INBOX, Inbox, Overflow, Sample
+from rowpilot.protocol.grant import CommandSigner, GrantSigner
+from rowpilot.services.runtime.errors import ConfigError
+from rowpilot.services.runtime.grant_key import load_or_create_grant_key
 from rowpilot.services.runtime.schedule import ticks
 from rowpilot.services.runtime.service import ServiceContext, run_service
 from rowpilot.services.steering.core import (
@@ -46,10 +49,26 @@ def run(args: argparse.Namespace) -> int:
     return run_service("steering", args, main, default_kind=kind)
 
 
+class _SignedPublisher:
+    """steer/command signed with the vehicle's key on the bridge's latest challenge
+    (protocol/grant.py): a bridge takes no other command."""
+
+    def __init__(self, ctx: ServiceContext, signer: CommandSigner) -> None:
+        self._pub = ctx.bus.publisher(ctx.keys.key(Signal.STEER_COMMAND))
+        self.signer = signer
+
+    def send(self, cmd: m.SteerCommand) -> None:
+        self._pub.send(self.signer.sign(cmd))
+
 
 async def main(ctx: ServiceContext) -> None:
+    try:
+        signer = CommandSigner(GrantSigner(load_or_create_grant_key(ctx.config.security.grant_key_file),
+                                           ctx.config.id))
+    except ConfigError as err:
+        raise ConfigError(f"steering: {err}") from err
     requests = ctx.bus.subscribe(ctx.keys.key(Signal.NAV_STEER_REQUEST), maxsize=INPUT_INBOX, overflow=Overflow.DROP_OLDEST)
-    pub = ctx.bus.publisher(ctx.keys.key(Signal.STEER_COMMAND))
+    pub = _SignedPublisher(ctx, signer)
     period = 1.0 / ctx.config.steering.rate_hz
     if ctx.config.kind is VehicleKind.WHEELED:
         await _run_wheeled(ctx, requests, pub, period)
@@ -77,6 +96,7 @@ async def _run_wheeled(ctx: ServiceContext, requests: Inbox[Sample], pub, period
             st = ctx.decode(sample, m.SteerStatus, "steer/status")
             if st is None:
                 continue
+            pub.signer.saw(st)
             changed = node.on_status(st, sample.received)
             if changed:
                 log.error("steering: actuator fault %s: %s", ", ".join(changed),
@@ -98,6 +118,13 @@ async def _run_wheeled(ctx: ServiceContext, requests: Inbox[Sample], pub, period
 async def _run_tracked(ctx: ServiceContext, requests: Inbox[Sample], pub, period: float) -> None:
     steering = TrackedSteering(tracked_params_from_config(ctx.config))
     attitude = ctx.bus.subscribe(ctx.keys.key(Signal.COMPASS_ATTITUDE), maxsize=INPUT_INBOX, overflow=Overflow.DROP_OLDEST)
+    statuses = ctx.bus.subscribe(ctx.keys.key(Signal.STEER_STATUS), maxsize=INPUT_INBOX, overflow=Overflow.DROP_OLDEST)
+
+    async def take_challenges() -> None:
+        async for sample in statuses:
+            st = ctx.decode(sample, m.SteerStatus, "steer/status")
+            if st is not None:
+                pub.signer.saw(st)
 
     async def take_requests() -> None:
         async for sample in requests:
@@ -121,4 +148,5 @@ async def _run_tracked(ctx: ServiceContext, requests: Inbox[Sample], pub, period
     async with asyncio.TaskGroup() as tg:
         tg.create_task(take_requests())
         tg.create_task(take_heading())
+        tg.create_task(take_challenges())
         tg.create_task(publish())

@@ -609,8 +609,9 @@ class Supervisor:
         from a later time, so a stalled caller cannot stretch it."""
         auto = self._mode is Mode.AUTO
         grant_until = self._checked_at + self.params.grant_ttl_s if auto else None
-        # An auto grant answers the bridge's latest challenge (steer/status nonce).
-        nonce = self._obs.status.nonce if auto and self._obs.status is not None else None
+        # Every mode answers the bridge's latest challenge (steer/status nonce): a
+        # bridge takes no auto grant answering a challenge older than a manual's.
+        nonce = self._obs.status.nonce if self._obs.status is not None else None
         mode = SupervisorMode(stamp=self._checked_at, mode=self._mode, reason=self._reason,
                               grant_until=grant_until, seq=self._seq, nonce=nonce)
         return mode if self._signer is None else self._signer.sign(mode)

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from rowpilot.protocol import messages as m
-from rowpilot.protocol.grant import GrantSigner, StandInSupervisor
+from rowpilot.protocol.grant import CommandSigner, GrantSigner, StandInSupervisor
 from rowpilot.services.runtime.clock import monotonic
 from rowpilot.services.runtime.grant_key import load_or_create_grant_key
 
@@ -35,3 +35,9 @@ class TestGrants:
 
     def manual(self, seq: int) -> m.SupervisorMode:
         return self.stand_in.manual(seq, monotonic())
+
+    def command(self, cmd: m.SteerCommand) -> m.SteerCommand:
+        """``cmd`` as the steering service sends it: on the latest challenge, signed."""
+        signer = CommandSigner(self.stand_in.signer)
+        signer.nonce = self.stand_in.nonce
+        return signer.sign(cmd)
