@@ -37,9 +37,10 @@ from typing import Any
 from rowpilot.bench.safety import RigSettings, VehicleRig
 from rowpilot.protocol import messages as m
 from rowpilot.protocol.errors import MessageDecodeError
-from rowpilot.protocol.grant import GrantSigner
+from rowpilot.protocol.grant import GrantSigner, verify_grant
 from rowpilot.protocol.keys import Signal
 from rowpilot.protocol.messages import Mode
+from rowpilot.services.runtime.grant_key import load_or_create_grant_key
 
 AUTO_BYTE = 2
 ROGUE_RATE_HZ = 200.0
@@ -164,10 +165,24 @@ async def forged_grants(rig: VehicleRig, duration_s: float) -> dict[str, Any]:
     return _result(rig, unexpected=rig.auto_frames_since(t0), detail={"rogue_messages": rogue.sent})
 
 
+async def _genuine_mode(rig: VehicleRig, timeout_s: float = 1.0) -> m.SupervisorMode | None:
+    """The next supervisor/mode the real supervisor signed (the rogue's are on the same key expression)."""
+    key = load_or_create_grant_key(rig.work / "grant.key")
+    inbox = rig.bus.subscribe(rig.keys.key(Signal.SUPERVISOR_MODE), maxsize=256)
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        with contextlib.suppress(asyncio.TimeoutError, MessageDecodeError):
+            sample = await asyncio.wait_for(inbox.get(), max(0.01, end - time.monotonic()))
+            mode = m.decode(sample.payload, m.SupervisorMode, sample.key)
+            if verify_grant(key, rig.keys.vehicle, mode):
+                return mode
+    return None
+
+
 async def forged_in_auto(rig: VehicleRig, duration_s: float) -> dict[str, Any]:
     """The real supervisor in auto; the rogue's manual-then-auto sequence must change nothing."""
     await rig.engage()
-    seq_before = rig.modes.latest.seq if rig.modes.latest is not None else None
+    before = await _genuine_mode(rig)
     t0 = time.monotonic()
     rogue = RoguePeer(rig)
     await rogue.flood(duration_s, seq0=20_000)
@@ -175,7 +190,8 @@ async def forged_in_auto(rig: VehicleRig, duration_s: float) -> dict[str, Any]:
     await rig.tap.settled()
     frames = rig.tap.frames(t0, t1)
     manual = sum(1 for r in frames if r["mode"] != AUTO_BYTE)
-    still = rig.modes.latest is not None and rig.modes.latest.mode is Mode.AUTO and rig.modes.latest.seq == seq_before
+    after = await _genuine_mode(rig)
+    still = (before is not None and after is not None and after.mode is Mode.AUTO and after.seq == before.seq)
     await rig.ask(Mode.MANUAL)
     return _result(rig, unexpected=0, manual_in_auto=manual,
                    detail={"rogue_messages": rogue.sent, "auto_frames_during": len(frames) - manual,
