@@ -50,7 +50,7 @@ from rowpilot.services.runtime.service import serve
 from rowpilot.sim.ecu import EcuFirmware, EcuOutputs, EcuParams, EcuSensors, hall_voltage_for_angle
 from rowpilot.sim.ecu_runner import EcuSimulation
 from rowpilot.sim.slcan_adapter import SlcanPtyAdapter
-from tests.support.grants import TestGrants
+from support.grants import TestGrants
 
 VEHICLE = "cantest"
 KEYS = KeySpace(VEHICLE)

@@ -529,10 +529,10 @@ async def test_monitor_stays_current_over_a_throttled_link():
             bus = await asyncio.wait_for(
                 ZenohBus.connect(ZenohSettings(connect=(f"tcp/127.0.0.1:{proxy.port}",))), 10.0)
             try:
-                feed, fleet = Feed(bus, "v1"), _fleet(only="v1")
-                lags, start = [], time.time()
-                while time.time() - start < 3.0:  # the dashboard's frame loop, at 10 Hz
-                    now = time.time()
+                feed, fleet = Feed(bus, "v1"), Fleet(MonitorParams(), time.monotonic(), "v1")
+                lags, start = [], time.monotonic()
+                while time.monotonic() - start < 3.0:  # the dashboard's frame loop, at 10 Hz
+                    now = time.monotonic()  # the receipt stamps' clock
                     feed.drain(fleet, now)
                     if now - start > 1.0 and fleet.vehicles["v1"].mode is not None:
                         lags.append(fleet.vehicles["v1"].lag_s(now))

@@ -25,7 +25,7 @@ def test_the_link_timeout_is_one_number_everywhere():
 
 def test_nothing_may_hold_auto_longer_than_the_device_would():
     with pytest.raises(ValueError):
-        GrantKeeper(max_age_s=safety.GRANT_MAX_AGE_S + 0.001)
+        GrantKeeper(bytes(32), "t1", lambda: 1, max_age_s=safety.GRANT_MAX_AGE_S + 0.001)
     with pytest.raises(ValueError):
         CommandSelector(VehicleKind.WHEELED, timeout_s=safety.COMMAND_TIMEOUT_MAX_S + 0.001)
     base = {"vehicle": {"id": "t1", "kind": "wheeled"}}

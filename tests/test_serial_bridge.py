@@ -36,7 +36,7 @@ from rowpilot.services.runtime.config import VehicleConfig, ZenohSettings, defau
 from rowpilot.services.runtime.errors import ConfigError
 from rowpilot.services.runtime.service import serve
 from support.pty_device import PtyDevice
-from tests.support.grants import TestGrants
+from support.grants import TestGrants
 
 VEHICLE = "serialtest"
 KEYS = KeySpace(VEHICLE)
