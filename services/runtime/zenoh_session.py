@@ -238,7 +238,13 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
     except zenoh.ZError as err:
         doc = zenoh_config_dict(settings)
         if _UNREACHABLE in str(err):
-            raise TransportError(f"no Zenoh router answers at {_endpoints(doc, 'connect')}") from err
+            # Zenoh says the same when the router refuses the login or the TLS handshake.
+            refused = [what for what, on in (
+                ("user/password", _get(doc, ("transport", "auth", "usrpwd", "user")) is not None),
+                ("TLS certificate", any(str(e).split("/", 1)[0] in _TLS_PROTOCOLS
+                                        for e in _endpoint_list(_get(doc, ("connect", "endpoints")))))) if on]
+            hint = f" (or it refuses this client's {' or '.join(refused)})" if refused else ""
+            raise TransportError(f"no Zenoh router answers at {_endpoints(doc, 'connect')}{hint}") from err
         where = (f"connecting to {_endpoints(doc, 'connect')}" if settings.mode is ZenohMode.CLIENT
                  else f"listening on {_endpoints(doc, 'listen')}")
         raise ConfigError(f"cannot open the Zenoh session ({settings.mode.value}, {where}): "
