@@ -223,6 +223,27 @@ def test_torn_last_line_is_reported_and_the_next_append_starts_fresh(tmp_path: P
     assert lines[-1] == encode(ev(3)), "glued onto the torn line"
 
 
+def test_a_large_acknowledged_line_after_a_torn_one_reads_back(tmp_path: Path) -> None:
+    # The log's own lines are not wire payloads: an event over the network decode
+    # cap (64 KiB for a SupervisorEvent) that append acknowledged must read back,
+    # not count as corrupt (the SIGKILL test's 8 MiB events, deterministically).
+    path = tmp_path / "events.jsonl"
+    big = ev(2, to="auto", pad="x" * (1 << 20))
+    with EventLog(path, max_bytes=1 << 30) as log:
+        log.append(ev(0))
+        log.append(ev(1, to="auto"))
+    with open(path, "ab") as f:
+        f.write((encode(big) + b"\n")[: 70_000])  # killed mid-write
+    with EventLog(path, max_bytes=1 << 30) as log:
+        log.append(big)
+        log.append(ev(3, to="auto"))
+    report = read_tail(path, max_events=1000, tail_bytes=1 << 30)
+    assert seqs(report) == [0, 1, 2, 3] and report.events[2] == big
+    assert report.corrupt_lines == 1 and not report.torn_last_line
+    report = read_tail(path)  # the default window ends inside the big line: skipped as a partial piece
+    assert seqs(report) == [3] and report.corrupt_lines == 0 and not report.torn_last_line
+
+
 def test_unterminated_but_complete_json_counts_as_torn(tmp_path: Path) -> None:
     path = tmp_path / "events.jsonl"
     path.write_bytes(encode(ev(0)) + b"\n" + encode(ev(1)))

@@ -35,8 +35,9 @@ import stat
 from dataclasses import dataclass
 from pathlib import Path
 
-from rowpilot.protocol.errors import MessageDecodeError
-from rowpilot.protocol.messages import Mode, SupervisorEvent, decode, encode
+import msgspec
+
+from rowpilot.protocol.messages import Mode, SupervisorEvent, encode
 from rowpilot.services.runtime.errors import ConfigError, ServiceError
 from rowpilot.services.supervisor.core import EventKind, LastRun
 
@@ -376,10 +377,20 @@ def _parse(chunk: tuple[bytes, bool]) -> tuple[list[SupervisorEvent], bool, int]
     return events, False, corrupt
 
 
+# The log's lines are read back with the log's own decoder, not protocol.decode:
+# decode is for payloads off the network and refuses one over its per-type cap
+# (a SupervisorEvent over 64 KiB), but a line the writer acknowledged must read
+# back whatever its size, or read_tail would count it corrupt and drop it (an
+# acknowledged event lost to the start). The reader bounds itself: a line is at
+# most the tail_bytes read_tail reads from the file.
+_LINE_DECODER = msgspec.json.Decoder(SupervisorEvent)
+
+
 def _parse_line(line: bytes) -> SupervisorEvent | None:
+    """The event on ``line``; None if it is not one (never raises on content)."""
     try:
-        return decode(line, SupervisorEvent)
-    except MessageDecodeError:
+        return _LINE_DECODER.decode(line)
+    except Exception:  # noqa: BLE001 - not JSON, not an event, nested too deep (RecursionError), ...
         return None
 
 
