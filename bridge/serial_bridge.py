@@ -273,10 +273,4 @@ class SerialBridge:
             for name in ("p1", "p50", "p99", "min", "max"):
                 counters[f"tx_period_{name}_us"] = round(getattr(stats, f"{name}_ms") * 1000.0)
         counters["tx_skipped_ticks"] = self._skipped_ticks
-        grants = self.gate.grants
-        counters["grant_refused"] = grants.refused
-        counters["grant_trips"] = grants.trips
-        counters["grant_forged"] = grants.forged  # supervisor/mode without a valid signature
-        counters["commands_forged"] = grants.commands_forged
-        counters["commands_refused"] = grants.commands_refused
-        counters["commands_wrong_kind"] = self.gate.commands.wrong_kind
+        counters.update(self.gate.counters())

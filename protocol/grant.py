@@ -117,12 +117,9 @@ class GrantSigner:
         return msgspec.structs.replace(command, sig=command_tag(self._key, self.vehicle, command))
 
 
-class CommandSigner:
-    """What the steering service signs its steer/command with: the vehicle's key and
-    the bridge's latest challenge (:meth:`saw` every steer/status). A bridge takes
-    only commands signed so and answering a live challenge of its own: no other
-    publisher can set the steering target under a genuine grant, and a recorded
-    command cannot be replayed."""
+class _Answerer:
+    """Signs with the vehicle's key, answering the bridge's latest challenge
+    (:meth:`saw` every steer/status)."""
 
     def __init__(self, signer: GrantSigner) -> None:
         self.signer = signer
@@ -131,24 +128,22 @@ class CommandSigner:
     def saw(self, status: SteerStatus) -> None:
         if status.nonce is not None:
             self.nonce = status.nonce
+
+
+class CommandSigner(_Answerer):
+    """What the steering service signs its steer/command with. A bridge takes only
+    commands signed so and answering a live challenge of its own: no other
+    publisher can set the steering target under a genuine grant, and a recorded
+    command cannot be replayed."""
 
     def sign(self, command: SteerCommand) -> SteerCommand:
         return self.signer.sign_command(msgspec.structs.replace(command, nonce=self.nonce))
 
 
-class StandInSupervisor:
+class StandInSupervisor(_Answerer):
     """Signed supervisor/mode messages for whatever plays the supervisor towards a
     real bridge: a benchmark, a test, the lockstep simulator's standing grant. It
-    answers the bridge's latest challenge (:meth:`saw` every steer/status) and
     decides nothing: it is not the supervisor's rules, only its signature."""
-
-    def __init__(self, signer: GrantSigner) -> None:
-        self.signer = signer
-        self.nonce: int | None = None
-
-    def saw(self, status: SteerStatus) -> None:
-        if status.nonce is not None:
-            self.nonce = status.nonce
 
     def auto(self, seq: int, now: float, ttl_s: float, reason: str = "") -> SupervisorMode:
         return self.signer.sign(SupervisorMode(stamp=now, mode=Mode.AUTO, reason=reason, grant_until=now + ttl_s,

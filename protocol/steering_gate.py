@@ -362,6 +362,18 @@ class SteeringGate:
         """The nonce the next steer/status carries."""
         return self.grants.challenge(now)
 
+    def counters(self) -> dict[str, int]:
+        """What was refused and why, for the bridge's diagnostics."""
+        g = self.grants
+        return {
+            "grant_refused": g.refused,  # signed, but latched, replayed or late
+            "grant_trips": g.trips,
+            "grant_forged": g.forged,  # supervisor/mode without a valid signature
+            "commands_forged": g.commands_forged,
+            "commands_refused": g.commands_refused,
+            "commands_wrong_kind": self.commands.wrong_kind,
+        }
+
     def on_mode(self, mode: SupervisorMode, received: float) -> None:
         self.grants.update(mode, received)
 
