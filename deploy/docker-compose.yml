@@ -10,12 +10,16 @@
 # mission.json) from the host directory $ROWPILOT_MISSION_DIR (default
 # deploy/missions/); without one it exits 2 (a configuration error).
 #
-# Zenoh: the router uses the IPC's config (user/password and access control); every
-# service logs in as "rowpilot-ipc" with service-client.json5 and connects to
-# tcp/router:7447 explicitly; multicast scouting is off in both files. The router
-# listens on tcp only here: the TLS laptop link needs certificates (deploy/INSTALL.md);
-# add "--listen tls/0.0.0.0:7448", mount the certificates and publish the port to
-# use it.
+# Zenoh: the router uses the IPC's config (user/password and access control,
+# /etc/rowpilot/zenoh/router-ipc.json5 and users.txt in the image); every service
+# logs in as its own user with its own file, deploy/zenoh/clients/<service>.json5
+# (in the image under /opt/rowpilot/deploy/), as on the IPC, and its healthcheck
+# with the same file (the router's with clients/router.json5, a read-only login).
+# Each connects to tcp/router:7447 explicitly; multicast scouting is off in every
+# file. The example passwords are fine here: nothing leaves the compose network.
+# The router listens on tcp only here: the TLS laptop link needs certificates
+# (deploy/INSTALL.md); add "--listen tls/0.0.0.0:7448", mount the certificates and
+# publish the port to use it.
 #
 # Devices: the simulator makes pseudo-terminals (GNSS, compass, RS232 steering
 # controller, slcan CAN adapter of the ECU) and puts stable symlinks to them in
@@ -70,7 +74,7 @@ services:
       test: >-
         python -m rowpilot.services.health --service router
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-        --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+        --zenoh-config /opt/rowpilot/deploy/zenoh/clients/router.json5
         --connect tcp/127.0.0.1:7447 --timeout 5 --require-diag
 
   sim:
@@ -79,7 +83,7 @@ services:
     command: >-
       rowpilot sim
       --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-      --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+      --zenoh-config /opt/rowpilot/deploy/zenoh/clients/sim.json5
       --connect tcp/router:7447
       --device-dir /run/rowpilot/devices
     volumes:
@@ -90,7 +94,7 @@ services:
       test: >-
         python -m rowpilot.services.health --service sim
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-        --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+        --zenoh-config /opt/rowpilot/deploy/zenoh/clients/sim.json5
         --connect tcp/router:7447 --timeout 5 --require-diag
 
   gnss:
@@ -99,7 +103,7 @@ services:
     command: >-
       rowpilot gnss
       --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-      --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+      --zenoh-config /opt/rowpilot/deploy/zenoh/clients/gnss.json5
       --connect tcp/router:7447
       --port /run/rowpilot/devices/gnss
     volumes:
@@ -110,7 +114,7 @@ services:
       test: >-
         python -m rowpilot.services.health --service gnss
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-        --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+        --zenoh-config /opt/rowpilot/deploy/zenoh/clients/gnss.json5
         --connect tcp/router:7447 --timeout 5 --require-diag
 
   compass:
@@ -119,7 +123,7 @@ services:
     command: >-
       rowpilot compass
       --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-      --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+      --zenoh-config /opt/rowpilot/deploy/zenoh/clients/compass.json5
       --connect tcp/router:7447
       --port /run/rowpilot/devices/compass
     volumes:
@@ -130,7 +134,7 @@ services:
       test: >-
         python -m rowpilot.services.health --service compass
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-        --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+        --zenoh-config /opt/rowpilot/deploy/zenoh/clients/compass.json5
         --connect tcp/router:7447 --timeout 5 --require-diag
 
   navigator:
@@ -139,7 +143,7 @@ services:
     command: >-
       rowpilot navigator
       --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-      --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+      --zenoh-config /opt/rowpilot/deploy/zenoh/clients/navigator.json5
       --connect tcp/router:7447
       --mission /etc/rowpilot/missions/${ROWPILOT_MISSION:-mission.json}
     volumes:
@@ -150,7 +154,7 @@ services:
       test: >-
         python -m rowpilot.services.health --service navigator
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-        --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+        --zenoh-config /opt/rowpilot/deploy/zenoh/clients/navigator.json5
         --connect tcp/router:7447 --timeout 5 --require-diag
 
   steering:
@@ -159,14 +163,14 @@ services:
     command: >-
       rowpilot steering
       --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-      --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+      --zenoh-config /opt/rowpilot/deploy/zenoh/clients/steering.json5
       --connect tcp/router:7447
     healthcheck:
       <<: *health
       test: >-
         python -m rowpilot.services.health --service steering
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-        --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+        --zenoh-config /opt/rowpilot/deploy/zenoh/clients/steering.json5
         --connect tcp/router:7447 --timeout 5 --require-diag
 
   # Tracked sprayer: the RS232 steering controller (the sim's "steering" device).
@@ -176,7 +180,7 @@ services:
     command: >-
       rowpilot bridge-serial
       --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-      --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+      --zenoh-config /opt/rowpilot/deploy/zenoh/clients/bridge-serial.json5
       --connect tcp/router:7447
       --port /run/rowpilot/devices/steering
     volumes:
@@ -187,7 +191,7 @@ services:
       test: >-
         python -m rowpilot.services.health --service bridge-serial
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-        --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+        --zenoh-config /opt/rowpilot/deploy/zenoh/clients/bridge-serial.json5
         --connect tcp/router:7447 --timeout 5 --require-diag
 
   # Wheeled tractor: the CAN steering ECU behind the sim's slcan adapter ("ecu").
@@ -198,7 +202,7 @@ services:
     command: >-
       rowpilot bridge-can
       --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-      --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+      --zenoh-config /opt/rowpilot/deploy/zenoh/clients/bridge-can.json5
       --connect tcp/router:7447
       --can-interface slcan --can-channel /run/rowpilot/devices/ecu
     volumes:
@@ -209,7 +213,7 @@ services:
       test: >-
         python -m rowpilot.services.health --service bridge-can
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-        --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+        --zenoh-config /opt/rowpilot/deploy/zenoh/clients/bridge-can.json5
         --connect tcp/router:7447 --timeout 5 --require-diag
 
   supervisor:
@@ -218,7 +222,7 @@ services:
     command: >-
       rowpilot supervisor
       --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-      --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+      --zenoh-config /opt/rowpilot/deploy/zenoh/clients/supervisor.json5
       --connect tcp/router:7447
     volumes:
       # The append-only event log (supervisor.event_log) outlives the container.
@@ -228,7 +232,7 @@ services:
       test: >-
         python -m rowpilot.services.health --service supervisor
         --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
-        --zenoh-config /etc/rowpilot/zenoh/service-client.json5
+        --zenoh-config /opt/rowpilot/deploy/zenoh/clients/supervisor.json5
         --connect tcp/router:7447 --timeout 5 --require-diag
 
 networks:
