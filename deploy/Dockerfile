@@ -29,15 +29,15 @@ COPY protocol ./protocol
 COPY services ./services
 COPY bridge ./bridge
 COPY sim ./sim
-RUN pip install .
+RUN pip install ".[sim]"
 
 COPY deploy ./deploy
-# The example credentials in users.txt / service-client.json5 must be replaced
-# for anything but the simulator (deploy/INSTALL.md, Users and passwords).
+# The example credentials in users.txt / clients/*.json5 must be replaced for
+# anything but the simulator (deploy/INSTALL.md, Users and passwords).
 RUN install -d -m 0755 /etc/rowpilot/zenoh \
  && install -m 0644 deploy/zenoh/router-ipc.json5 deploy/zenoh/laptop-client.json5 /etc/rowpilot/zenoh/ \
- && install -m 0640 -g rowpilot deploy/zenoh/service-client.json5 deploy/zenoh/users.txt /etc/rowpilot/zenoh/ \
- && install -d -o rowpilot -g rowpilot /run/rowpilot/devices /var/lib/rowpilot
+ && install -m 0640 -g rowpilot deploy/zenoh/users.txt /etc/rowpilot/zenoh/ \
+ && install -d -o rowpilot -g rowpilot /run/rowpilot/devices /var/lib/rowpilot /var/lib/rowpilot/keys
 
 USER rowpilot
 

@@ -165,6 +165,8 @@ services:
       --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml
       --zenoh-config /opt/rowpilot/deploy/zenoh/clients/steering.json5
       --connect tcp/router:7447
+    volumes:
+      - keys:/var/lib/rowpilot/keys
     healthcheck:
       <<: *health
       test: >-
@@ -186,6 +188,7 @@ services:
     volumes:
       - devices:/run/rowpilot/devices:ro
       - ptys:/dev/pts
+      - keys:/var/lib/rowpilot/keys
     healthcheck:
       <<: *health
       test: >-
@@ -208,6 +211,7 @@ services:
     volumes:
       - devices:/run/rowpilot/devices:ro
       - ptys:/dev/pts
+      - keys:/var/lib/rowpilot/keys
     healthcheck:
       <<: *health
       test: >-
@@ -227,6 +231,8 @@ services:
     volumes:
       # The append-only event log (supervisor.event_log) outlives the container.
       - state:/var/lib/rowpilot
+      # The grant key, shared with steering and the bridges (docs/security.md).
+      - keys:/var/lib/rowpilot/keys
     healthcheck:
       <<: *health
       test: >-
@@ -250,3 +256,5 @@ volumes:
       o: newinstance,ptmxmode=0666
   # /var/lib/rowpilot: the supervisor's event log.
   state: {}
+  # /var/lib/rowpilot/keys: the vehicle's grant key (supervisor, steering, bridges).
+  keys: {}

@@ -162,8 +162,13 @@ def test_compose_layout(compose, compose_tractor):
     for reader in DEVICE_READERS:
         assert services[reader]["depends_on"]["sim"]["condition"] == "service_healthy"
         mounts = {v.split(":")[0]: v.split(":")[1] for v in services[reader]["volumes"]}
+        mounts.pop("keys", None)  # the bridges also hold the grant key (below)
         assert mounts == {"devices": "/run/rowpilot/devices", "ptys": "/dev/pts"}, reader
     assert {"devices:/run/rowpilot/devices:rw", "ptys:/dev/pts:rw"} <= sim_volumes
+    # The grant key is shared by exactly the supervisor, steering and the bridges.
+    holders = {name for name, svc in services.items()
+               if any(v.split(":")[0] == "keys" for v in svc.get("volumes", []))}
+    assert holders == {"supervisor", "steering", "bridge-serial", "bridge-can"}, holders
     assert compose["volumes"]["ptys"]["driver_opts"]["type"] == "devpts"
     # The navigator's mission comes from the host, through its missions volume.
     nav = services["navigator"]
@@ -192,9 +197,6 @@ def test_image_provides_every_path_compose_uses(compose, compose_tractor):
         assert (REPO / copied).exists(), copied
 
 
-@pytest.mark.xfail(strict=True, reason="deploy/Dockerfile still installs deploy/zenoh/service-client.json5, "
-                   "replaced by deploy/zenoh/clients/<service>.json5: drop it from the Dockerfile's install "
-                   "line, then this marker")
 def test_every_deploy_file_the_dockerfile_names_exists():
     dockerfile = (DEPLOY / "Dockerfile").read_text()
     named = set(re.findall(r"\bdeploy/[\w./-]+", dockerfile))

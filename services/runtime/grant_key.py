@@ -58,6 +58,7 @@ def _read(path: Path) -> bytes:
 def _create(path: Path) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
+        path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         try:
             os.write(fd, format_grant_key(os.urandom(GRANT_KEY_BYTES)).encode("ascii"))
