@@ -33,6 +33,7 @@ COMMANDS: tuple[Command, ...] = (
     Command("report", "rowpilot.services.recorder.report", "paper-style report from an MCAP recording"),
     Command("monitor", "rowpilot.services.monitor.main", "live terminal dashboard of a vehicle"),
     Command("calibrate", "rowpilot.services.steering.calibrate", "wheel-angle sensor calibration procedure"),
+    Command("plan", "rowpilot.services.planner.main", "coverage plan from a field boundary: mission, GeoJSON, PNG, metrics"),
     Command("bench", "rowpilot.bench.main", "benchmarks (sensors, tracking, steering, safety, footprint)"),
     Command("demo", "rowpilot.demo.main", "simulated mission on the embedded default"),
     Command("up", "rowpilot.services.launcher.main", "launch the services a vehicle config names"),

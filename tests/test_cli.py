@@ -86,7 +86,8 @@ def test_full_parser_knows_every_command():
 
 
 def _minimal_args(name: str) -> list[str]:
-    return {"calibrate": ["was", "x.mcap"], "bench": ["sim"], "report": ["x.mcap"], "replay": ["x.mcap"]}.get(name, [])
+    return {"calibrate": ["was", "x.mcap"], "bench": ["sim"], "report": ["x.mcap"], "replay": ["x.mcap"],
+            "plan": ["field.geojson"]}.get(name, [])
 
 
 def test_bad_config_exits_2(tmp_path):

@@ -39,6 +39,7 @@ GROUPS: dict[str, tuple[str, ...]] = {
     "rowpilot.services.recorder": ("tools",),
     "rowpilot.services.monitor": ("tools",),
     "rowpilot.services.steering.calibrate": ("tools",),
+    "rowpilot.services.planner": ("plan",),
     "rowpilot.bench": ("sim", "tools"),
     "rowpilot.demo": ("sim", "tools"),
 }

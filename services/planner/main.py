@@ -1,0 +1,96 @@
+"""``rowpilot plan``: a field boundary to a coverage mission (and GeoJSON, PNG, metrics).
+
+    rowpilot plan FIELD.geojson|.kml|TASKDATA.XML|.shp --vehicle-kind wheeled --out plan/
+        [--width 6] [--turn-radius 4.5] [--headland-passes 1] [--heading 12.5 | --objective turns]
+        [--pattern auto|serpentine|skip] [--skip 2] [--headland last] [--speed-kmh 8] [--no-png]
+
+Writes ``mission.json`` (the navigator's mission file), ``plan.geojson``,
+``metrics.json`` and ``preview.png`` into ``--out`` and prints the metrics.
+Exit 2 with one line naming the file and the feature for bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path as FilePath
+
+from rowpilot.protocol.messages import VehicleKind
+from rowpilot.services.runtime.errors import ServiceError
+
+log = logging.getLogger(__name__)
+
+EXIT_OK, EXIT_USAGE = 0, 2
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("boundary", help="field boundary: .geojson/.json, .kml, ISOXML TASKDATA.XML or .shp")
+    parser.add_argument("--out", default="rowpilot-plan", help="output directory (default ./rowpilot-plan)")
+    parser.add_argument("--vehicle-kind", choices=[k.value for k in VehicleKind], default=None,
+                        help="vehicle kind (default: the config's, else wheeled)")
+    parser.add_argument("--width", type=float, help="working width in m (default: wheeled 6, tracked 5)")
+    parser.add_argument("--turn-radius", type=float,
+                        help="minimum turn radius in m (default: the config's, else wheeled 4.5, tracked 0.5)")
+    parser.add_argument("--headland-passes", type=int, default=1, help="at least this many headland passes")
+    parser.add_argument("--heading", type=float, help="swath heading in degrees from north (AB); default searched")
+    parser.add_argument("--objective", choices=["turns", "non-working"], default="non-working",
+                        help="what the heading search minimises (default non-working distance)")
+    parser.add_argument("--pattern", choices=["auto", "serpentine", "skip"], default="auto")
+    parser.add_argument("--skip", type=int, help="with --pattern skip: swaths skipped (default the best)")
+    parser.add_argument("--headland", choices=["first", "last"], default="first",
+                        help="drive the headland passes first or last")
+    parser.add_argument("--speed-kmh", type=float, default=8.0, help="speed for the time estimate")
+    parser.add_argument("--field-id", help="ISOXML: the PFD id or designator (default the first with a boundary)")
+    parser.add_argument("--mission-id", help="mission id (default the field's name)")
+    parser.add_argument("--baseline", action="store_true",
+                        help="plan the comparison baseline (longest edge, plain serpentine) instead")
+    parser.add_argument("--no-png", action="store_true", help="skip the PNG preview")
+
+
+def run(args: argparse.Namespace) -> int:
+    from rowpilot.services.runtime.service import setup_logging
+
+    setup_logging(getattr(args, "log_level", "WARNING") or "WARNING")
+    try:
+        from rowpilot.services.planner.boundary import load_boundary
+        from rowpilot.services.planner.coverage import PlannerParams, VehicleSpec, baseline_params, plan_coverage
+        from rowpilot.services.planner.export import write_outputs
+    except ImportError as err:
+        print(f"plan: needs the plan extra (pip install 'rowpilot[plan]'): {err}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        vehicle = _vehicle(args, VehicleSpec)
+        params = PlannerParams(headland_passes=args.headland_passes, swath_heading_deg=args.heading,
+                               objective=args.objective, pattern=args.pattern, skip=args.skip,
+                               headland_order=args.headland, speed_kmh=args.speed_kmh)
+        if args.baseline:
+            params = baseline_params(params)
+        field = load_boundary(args.boundary, args.field_id)
+        plan = plan_coverage(field, vehicle, params)
+        files = write_outputs(plan, args.out, args.mission_id or field.name, png=not args.no_png)
+    except ServiceError as err:
+        print(f"plan: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    print(json.dumps({"files": files, "metrics": plan.metrics}, indent=2))
+    return EXIT_OK
+
+
+def _vehicle(args: argparse.Namespace, spec_type):
+    """From the options, over the vehicle config's (when --config is given), over the defaults."""
+    kind = VehicleKind(args.vehicle_kind) if args.vehicle_kind else None
+    radius = None
+    if getattr(args, "config", None):
+        from rowpilot.services.runtime.config import load_vehicle_config
+
+        cfg = load_vehicle_config(FilePath(args.config))
+        kind = kind or cfg.kind
+        if cfg.kind is VehicleKind.WHEELED:
+            radius = cfg.wheeled.min_turn_radius_m
+        else:
+            radius = cfg.tracked.track_distance_m / 2.0
+    base = spec_type.default(kind or VehicleKind.WHEELED)
+    return spec_type(base.kind, args.width if args.width is not None else base.working_width_m,
+                     args.turn_radius if args.turn_radius is not None else (radius or base.min_turn_radius_m),
+                     base.pivot_offset_m)
