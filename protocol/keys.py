@@ -31,6 +31,9 @@ class Signal(enum.Enum):
 
     GNSS_FIX = ("gnss", "fix")
     GNSS_HEADING = ("gnss", "heading")
+    GNSS_SKY = ("gnss", "sky")
+    GNSS_RTCM = ("gnss", "rtcm")
+    GNSS_CORRECTIONS = ("gnss", "corrections")
     COMPASS_ATTITUDE = ("compass", "attitude")
     NAV_STATE = ("nav", "state")
     NAV_STEER_REQUEST = ("nav", "steer_request")

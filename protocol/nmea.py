@@ -31,6 +31,7 @@ from __future__ import annotations
 import datetime as dt
 import math
 import re
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from enum import Enum, IntEnum
@@ -210,7 +211,7 @@ class GstMessage:
     rms_m: float | None
     semi_major_m: float | None
     semi_minor_m: float | None
-    orientation_deg: float | None  # of the semi-major axis, from true north
+    orientation_deg: float | None  # of the semi-major axis, from true north; negatives wrapped
     sigma_lat_m: float | None
     sigma_lon_m: float | None
     sigma_alt_m: float | None
@@ -288,6 +289,108 @@ class HprMessage:
     station_id: str | None
 
 
+@dataclass(frozen=True, slots=True)
+class GnsMessage:
+    """GNS (NMEA 4.x): position with one mode letter per constellation.
+
+    ``modes`` is the mode field as sent, one letter per system in the order
+    GPS, GLONASS, Galileo, BeiDou, QZSS, NavIC (N no fix, A autonomous, D
+    differential, P precise, R RTK fixed, F RTK float, E dead reckoning, M
+    manual, S simulator); ``quality`` is the solution's quality on the GGA
+    scale (:func:`gns_quality`)."""
+
+    talker: str
+    utc_time: dt.time | None
+    lat_deg: float | None
+    lon_deg: float | None
+    modes: str
+    quality: int
+    sats: int | None
+    hdop: float | None
+    alt_m: float | None
+    geoid_separation_m: float | None
+    diff_age_s: float | None
+    diff_station: str | None
+    nav_status: str | None  # NMEA 4.1: S safe, C caution, U unsafe, V not valid
+
+
+@dataclass(frozen=True, slots=True)
+class GsaMessage:
+    """GSA: DOPs and the satellites used. ``fix_type`` 1 no fix, 2 2D, 3 3D;
+    ``system_id`` (NMEA 4.1) names the constellation of ``sv_ids``."""
+
+    talker: str
+    op_mode: str | None  # M manual, A automatic 2D/3D
+    fix_type: int | None
+    sv_ids: tuple[int, ...]
+    pdop: float | None
+    hdop: float | None
+    vdop: float | None
+    system_id: int | None
+
+
+@dataclass(frozen=True, slots=True)
+class SkySatellite:
+    """One satellite of a GSV: id, elevation and azimuth (deg), C/N0 (dB-Hz; None when not tracked)."""
+
+    svid: int
+    elevation_deg: int | None
+    azimuth_deg: int | None
+    snr_dbhz: int | None
+
+
+@dataclass(frozen=True, slots=True)
+class GsvMessage:
+    """GSV: satellites in view, up to four per sentence, ``msg_num`` of ``num_msgs``."""
+
+    talker: str
+    num_msgs: int
+    msg_num: int
+    sats_in_view: int
+    satellites: tuple[SkySatellite, ...]
+    signal_id: str | None  # NMEA 4.1 signal id (hex), None before 4.1
+
+
+@dataclass(frozen=True, slots=True)
+class ZdaMessage:
+    """ZDA: UTC time and date (the date for receivers that send no RMC)."""
+
+    talker: str
+    utc_time: dt.time | None
+    utc_date: dt.date | None
+    zone_hours: int | None
+    zone_minutes: int | None
+
+
+@dataclass(frozen=True, slots=True)
+class ThsMessage:
+    """THS: true heading with a mode (A autonomous, E estimated, M manual, S
+    simulator); ``quality`` is the mode on the GGA scale, None for A (as
+    good as the epoch's fix, like HDT). Mode V (not valid) decodes to None."""
+
+    talker: str
+    heading_deg: float
+    mode: str
+    quality: int | None
+
+
+@dataclass(frozen=True, slots=True)
+class GbsMessage:
+    """GBS: RAIM integrity: expected position errors (m, 1-sigma; some receivers
+    print them signed) and the most
+    likely failed satellite with its probability, bias and bias deviation."""
+
+    talker: str
+    utc_time: dt.time | None
+    err_lat_m: float | None
+    err_lon_m: float | None
+    err_alt_m: float | None
+    failed_svid: int | None
+    failed_probability: float | None
+    bias_m: float | None
+    bias_sigma_m: float | None
+
+
 NmeaMessage = (
     GgaMessage
     | RmcMessage
@@ -297,6 +400,12 @@ NmeaMessage = (
     | HdgMessage
     | AvrMessage
     | HprMessage
+    | GnsMessage
+    | GsaMessage
+    | GsvMessage
+    | ZdaMessage
+    | ThsMessage
+    | GbsMessage
 )
 
 
@@ -573,6 +682,19 @@ def _angle_360(f: _Fields, name: str) -> float | None:
     return None if value is None else wrap_heading_deg(value)
 
 
+def _axis_180(f: _Fields, name: str) -> float | None:
+    """An axis orientation (GST error ellipse): -1.1 deg is the same axis as
+    178.9 deg, so a negative value (down to one turn) is turned by half turns
+    into [0, 180) rather than refused; 0..360 is kept as sent (in [0, 360))."""
+    value = f.number(name)
+    _check_range(f.what, name, value, -360.0, 360.0)
+    if value is None:
+        return None
+    while value < 0.0:
+        value += 180.0
+    return wrap_heading_deg(value)
+
+
 def _non_negative(f: _Fields, name: str) -> float | None:
     value = f.number(name)
     _check_range(f.what, name, value, 0.0, math.inf)
@@ -717,7 +839,7 @@ def _decode_gst(f: _Fields, talker: str) -> GstMessage:
         rms_m=_non_negative(f, "rangeRms"),
         semi_major_m=_non_negative(f, "stdMajor"),
         semi_minor_m=_non_negative(f, "stdMinor"),
-        orientation_deg=_angle_360(f, "orient"),
+        orientation_deg=_axis_180(f, "orient"),
         sigma_lat_m=_non_negative(f, "stdLat"),
         sigma_lon_m=_non_negative(f, "stdLong"),
         sigma_alt_m=_non_negative(f, "stdAlt"),
@@ -792,6 +914,178 @@ def _decode_hpr(f: _Fields, talker: str) -> HprMessage:
     )
 
 
+# GNS mode letters (NMEA 4.x) to the GGA scale; the best letter of any
+# constellation is the solution's (S, simulator, whatever else is there).
+_GNS_QUALITY = MappingProxyType({
+    "R": GgaQuality.RTK_FIXED,
+    "F": GgaQuality.RTK_FLOAT,
+    "P": GgaQuality.PPS,
+    "D": GgaQuality.DGPS,
+    "A": GgaQuality.GPS,
+    "E": GgaQuality.DEAD_RECKONING,
+    "M": GgaQuality.MANUAL,
+    "N": GgaQuality.INVALID,
+})
+_GNS_RANK = "RFPDAEMN"
+
+
+def gns_quality(modes: str) -> int:
+    """The GGA-scale quality of a GNS mode field ("RR", "AN", "NNNNNN"...)."""
+    if "S" in modes:
+        return int(GgaQuality.SIMULATION)
+    for letter in _GNS_RANK:
+        if letter in modes:
+            return int(_GNS_QUALITY[letter])
+    return int(GgaQuality.INVALID)
+
+
+def _decode_gns(f: _Fields, talker: str) -> GnsMessage:
+    lat, lon = _lat_lon(f)
+    modes = f.text("posMode").upper()
+    if not modes or any(c not in "NADPRFEMS" for c in modes) or len(modes) > 8:
+        raise f._bad("posMode", "not a string of mode letters N A D P R F E M S")
+    alt = f.number("alt")
+    _check_range(f.what, "alt", alt, -1000.0, 100_000.0)
+    sep = f.number("sep")
+    _check_range(f.what, "sep", sep, -200.0, 200.0)
+    return GnsMessage(
+        talker=talker,
+        utc_time=f.time("time"),
+        lat_deg=lat,
+        lon_deg=lon,
+        modes=modes,
+        quality=gns_quality(modes),
+        sats=_count(f, "numSV"),
+        hdop=_non_negative(f, "HDOP"),
+        alt_m=alt,
+        geoid_separation_m=sep,
+        diff_age_s=_non_negative(f, "diffAge"),
+        diff_station=f.string("diffStation"),
+        nav_status=f.char("navStatus", "SCUV"),
+    )
+
+
+def _hex_id(f: _Fields, name: str) -> int | None:
+    text = f.text(name)
+    if text == "":
+        return None
+    try:
+        return int(text, 16)
+    except ValueError:
+        raise f._bad(name, "not a hex id") from None
+
+
+def _decode_gsa(f: _Fields, talker: str) -> GsaMessage:
+    fix_type = f.integer("navMode")
+    _check_range(f.what, "navMode", fix_type, 1, 3)
+    ids = []
+    for i in range(1, 13):
+        sv = f.integer(f"svid_{i:02d}")
+        _check_range(f.what, f"svid_{i:02d}", sv, 0, 999)
+        if sv is not None:
+            ids.append(sv)
+    return GsaMessage(
+        talker=talker,
+        op_mode=f.char("opMode", "MA"),
+        fix_type=fix_type,
+        sv_ids=tuple(ids),
+        pdop=_non_negative(f, "PDOP"),
+        hdop=_non_negative(f, "HDOP"),
+        vdop=_non_negative(f, "VDOP"),
+        system_id=_hex_id(f, "systemId"),
+    )
+
+
+def _decode_gsv(f: _Fields, talker: str) -> GsvMessage:
+    num_msgs = f.integer("numMsg", required=True)
+    msg_num = f.integer("msgNum", required=True)
+    in_view = f.integer("numSV", required=True)
+    assert num_msgs is not None and msg_num is not None and in_view is not None
+    _check_range(f.what, "numMsg", num_msgs, 1, 99)
+    _check_range(f.what, "msgNum", msg_num, 1, num_msgs)
+    _check_range(f.what, "numSV", in_view, 0, 999)
+    sats = []
+    i = 1
+    while f"svid_{i:02d}" in f.raw:
+        sv = f.integer(f"svid_{i:02d}")
+        elev = f.integer(f"elv_{i:02d}")
+        az = f.integer(f"az_{i:02d}")
+        cno = f.integer(f"cno_{i:02d}")
+        _check_range(f.what, f"elv_{i:02d}", elev, -90, 90)
+        _check_range(f.what, f"az_{i:02d}", az, 0, 360)
+        _check_range(f.what, f"cno_{i:02d}", cno, 0, 99)
+        if sv is not None:
+            sats.append(SkySatellite(sv, elev, None if az is None else az % 360, cno))
+        i += 1
+    signal = f.text("signalID") or None
+    return GsvMessage(talker=talker, num_msgs=num_msgs, msg_num=msg_num, sats_in_view=in_view,
+                      satellites=tuple(sats), signal_id=signal)
+
+
+def _decode_zda(f: _Fields, talker: str) -> ZdaMessage:
+    day, month, year = f.integer("day"), f.integer("month"), f.integer("year")
+    date = None
+    if day is not None or month is not None or year is not None:
+        if day is None or month is None or year is None:
+            raise f._bad("day", "day, month and year must come together")
+        try:
+            date = dt.date(year, month, day)
+        except ValueError as err:
+            raise NmeaRangeError(f"{f.what}: date {year}-{month}-{day}: {err}") from err
+    zone = []
+    for name, limit in (("ltzh", 13), ("ltzn", 59)):
+        text = f.text(name)  # pynmeagps keeps these as text ("-05")
+        if text == "":
+            zone.append(None)
+            continue
+        if not re.fullmatch(r"[+-]?[0-9]{1,2}", text):
+            raise f._bad(name, "not a zone offset")
+        zone.append(int(text))
+        _check_range(f.what, name, zone[-1], -limit, limit)
+    hours, minutes = zone
+    return ZdaMessage(talker=talker, utc_time=f.time("time"), utc_date=date, zone_hours=hours, zone_minutes=minutes)
+
+
+# THS mode indicator (NMEA 4.x) on the GGA scale; A is "as good as the fix".
+_THS_QUALITY = MappingProxyType({
+    "A": None,
+    "E": int(GgaQuality.DEAD_RECKONING),
+    "M": int(GgaQuality.MANUAL),
+    "S": int(GgaQuality.SIMULATION),
+})
+
+
+def _decode_ths(f: _Fields, talker: str) -> ThsMessage | None:
+    mode = f.char("mi", "AEMSV")
+    heading = _angle_360(f, "headt")
+    if heading is None or mode in (None, "V"):
+        return None  # no heading, or one the receiver says is not valid
+    return ThsMessage(talker=talker, heading_deg=heading, mode=mode, quality=_THS_QUALITY[mode])
+
+
+def _decode_gbs(f: _Fields, talker: str) -> GbsMessage:
+    err = {}
+    for name in ("errLat", "errLon", "errAlt"):
+        # Signed in receivers' output (u-blox prints -0.031): the size is what counts.
+        err[name] = f.number(name)
+        _check_range(f.what, name, err[name], -1e5, 1e5)
+    prob = f.number("prob")
+    _check_range(f.what, "prob", prob, 0.0, 1.0)
+    bias = f.number("bias")
+    _check_range(f.what, "bias", bias, -1e6, 1e6)
+    return GbsMessage(
+        talker=talker,
+        utc_time=f.time("time"),
+        err_lat_m=err["errLat"],
+        err_lon_m=err["errLon"],
+        err_alt_m=err["errAlt"],
+        failed_svid=_count(f, "svid"),
+        failed_probability=prob,
+        bias_m=bias,
+        bias_sigma_m=_non_negative(f, "stddev"),
+    )
+
+
 _STANDARD = MappingProxyType({
     "GGA": _decode_gga,
     "RMC": _decode_rmc,
@@ -800,6 +1094,12 @@ _STANDARD = MappingProxyType({
     "HDT": _decode_hdt,
     "HDG": _decode_hdg,
     "HPR": _decode_hpr,
+    "GNS": _decode_gns,
+    "GSA": _decode_gsa,
+    "GSV": _decode_gsv,
+    "ZDA": _decode_zda,
+    "THS": _decode_ths,
+    "GBS": _decode_gbs,
 })
 
 # An address starting with 'P' is proprietary (NMEA 0183: 'P' + maker code),
@@ -1033,6 +1333,16 @@ class NmeaDecoder:
                 out.append(message)
         return out
 
+    def feed_sized(self, data: bytes) -> list[tuple[NmeaMessage, int]]:
+        """As :meth:`feed`, each message with its sentence's length on the
+        line (CR LF included), for :meth:`EpochAssembler.feed`."""
+        out: list[tuple[NmeaMessage, int]] = []
+        for sentence in self._framer.feed(data):
+            message = self._decode_counted(sentence)
+            if message is not None:
+                out.append((message, len(sentence) + 2))
+        return out
+
     def _decode_counted(self, sentence: bytes) -> NmeaMessage | None:
         stats = self._stats
         try:
@@ -1062,35 +1372,77 @@ class NmeaDecoder:
 class EpochPart(Enum):
     """What a receiver epoch can contain; sentences fill one part each."""
 
-    POSITION = "position"  # GGA
+    POSITION = "position"  # GGA or GNS
     VELOCITY = "velocity"  # RMC or VTG
     ACCURACY = "accuracy"  # GST
-    HEADING = "heading"  # HDT, PTNL,AVR or HPR
+    HEADING = "heading"  # HDT, THS, PTNL,AVR or HPR
+    SKY = "sky"  # GSA, GSV
+    DATE = "date"  # RMC or ZDA
+    INTEGRITY = "integrity"  # GBS
+
+
+ASSUMED_BAUD = 115200
+"""Line rate assumed when none is given (a USB receiver, a pyserial URL)."""
 
 
 @dataclass(frozen=True, slots=True)
 class EpochAssemblerParams:
-    """``required``: parts whose arrival emits the epoch at once (POSITION is
-    always needed to emit at all). Put HEADING/ACCURACY in it when the receiver
-    sends HDT/GST and you want them in the same epoch, at the cost of waiting
-    for them. ``timeout_s``: longest wait after an epoch's first sentence;
-    keep it below the receiver's output period."""
+    """How the assembler times epochs (docs/nmea.md, "Epoch assembly").
 
-    required: frozenset[EpochPart] = frozenset({EpochPart.POSITION, EpochPart.VELOCITY})
-    timeout_s: float = 0.1
+    ``baud``: the line's rate (8N1: baud / 10 bytes/s), which bounds how long a
+    sentence takes to arrive; None when unknown (:data:`ASSUMED_BAUD`).
+    ``read_latency_s``: how late the host may see bytes (the serial driver,
+    the service's poll). ``initial_period_s``: the inter-epoch period assumed
+    until it is measured from the epochs' UTC times. ``learn_epochs``: how many
+    epochs in a row must agree before a first or last sentence is learned.
+    ``required``: optional; when set (it must hold POSITION), an epoch is
+    also emitted the moment these parts are in, whatever was learned.
+    """
+
+    baud: int | None = None
+    read_latency_s: float = 0.03
+    initial_period_s: float = 1.0
+    learn_epochs: int = 3
+    required: frozenset[EpochPart] = frozenset()
 
     def __post_init__(self) -> None:
-        if EpochPart.POSITION not in self.required:
+        if self.required and EpochPart.POSITION not in self.required:
             raise ValueError("required must include EpochPart.POSITION")
-        if not self.timeout_s > 0.0:
-            raise ValueError("timeout_s must be > 0")
+        if self.baud is not None and not 50 <= self.baud <= 10_000_000:
+            raise ValueError(f"baud {self.baud} outside 50..10000000")
+        if not 0.0 <= self.read_latency_s <= 1.0:
+            raise ValueError("read_latency_s must be in [0, 1] s")
+        if not 0.0 < self.initial_period_s <= 10.0:
+            raise ValueError("initial_period_s must be in (0, 10] s")
+        if not 1 <= self.learn_epochs <= 20:
+            raise ValueError("learn_epochs must be in 1..20")
+
+    @property
+    def byte_rate(self) -> float:
+        """Bytes per second on the line (start + 8 data + stop bits)."""
+        return (self.baud or ASSUMED_BAUD) / 10.0
+
+
+@dataclass(frozen=True, slots=True)
+class SkyEntry:
+    """One satellite in view: ``system`` is the talker of its GSV (GP, GL, GA, GB/BD, GQ, GI)."""
+
+    system: str
+    svid: int
+    elevation_deg: int | None
+    azimuth_deg: int | None
+    snr_dbhz: int | None
+    used: bool
 
 
 @dataclass(frozen=True, slots=True)
 class GnssEpoch:
     """One receiver epoch, merged. ``stamp`` is the receipt time (as given to
     :meth:`EpochAssembler.feed`) of the epoch's first sentence. ``complete``
-    tells whether every required part was in."""
+    tells whether every usually sent (learned) and every required sentence was
+    in; ``sentences`` lists the addresses merged, in arrival order;
+    ``closed_by`` says what ended it (``complete``, ``next``, ``idle``,
+    ``timeout``)."""
 
     stamp: float
     utc_time: dt.time
@@ -1109,8 +1461,26 @@ class GnssEpoch:
     sigma_lon_m: float | None
     sigma_alt_m: float | None
     heading_deg: float | None
-    heading_quality: int | None  # GGA scale; None when the source (HDT) has none
+    heading_quality: int | None  # GGA scale; None when the source (HDT, THS mode A) has none
     complete: bool
+    gns_modes: str | None = None
+    rms_m: float | None = None
+    sigma_major_m: float | None = None
+    sigma_minor_m: float | None = None
+    sigma_orientation_deg: float | None = None
+    pdop: float | None = None
+    vdop: float | None = None
+    fix_type: int | None = None  # GSA: 1 no fix, 2 2D, 3 3D
+    sats_used: int | None = None  # GSA
+    sats_in_view: int | None = None  # GSV
+    satellites: tuple[SkyEntry, ...] = ()
+    integrity_lat_m: float | None = None  # GBS expected errors
+    integrity_lon_m: float | None = None
+    integrity_alt_m: float | None = None
+    integrity_failed_svid: int | None = None
+    heading_source: str | None = None  # "HDT", "THS", "AVR", "HPR"
+    sentences: tuple[str, ...] = ()
+    closed_by: str = ""
 
     @property
     def ellipsoid_height_m(self) -> float | None:
@@ -1122,162 +1492,368 @@ class GnssEpoch:
 @dataclass(slots=True)
 class EpochStats:
     emitted: int = 0
-    incomplete: int = 0  # emitted without every required part
-    dropped_no_position: int = 0  # epochs that never got a GGA
+    incomplete: int = 0  # emitted without every learned / required sentence
+    dropped_no_position: int = 0  # epochs that never got a GGA or GNS
     late: int = 0  # sentences for an epoch already emitted
     untimed_dropped: int = 0  # GGA/RMC/... without a UTC time (no fix yet)
+    duplicates: int = 0  # the same timed sentence twice in one epoch
+    closed_complete: int = 0  # on the learned last sentence (or the required parts)
+    closed_next: int = 0  # by the next epoch's first sentence
+    closed_idle: int = 0  # the line fell silent
+    closed_timeout: int = 0  # a period went by without the learned last sentence
+    unlearned: int = 0  # what was learned proved wrong (a sentence came late)
+
+
+@dataclass(frozen=True, slots=True)
+class LearnedCycle:
+    """What the assembler has learned of the receiver (None: not yet)."""
+
+    period_s: float | None
+    first: str | None
+    last: str | None
+    usual: tuple[str, ...]
+    idle_limit_s: float
+    max_wait_s: float
+
+
+_Token = tuple
 
 
 @dataclass(slots=True)
 class _OpenEpoch:
-    key: dt.time
+    key: dt.time | None
     stamp: float
-    parts: dict[str, object] = field(default_factory=dict)
+    last: float
+    msgs: dict[_Token, object] = field(default_factory=dict)
+    tokens: list[_Token] = field(default_factory=list)
 
 
-_TIMED_SLOTS = MappingProxyType(
-    {GgaMessage: "gga", RmcMessage: "rmc", GstMessage: "gst", AvrMessage: "heading", HprMessage: "heading"}
-)
-_UNTIMED_SLOTS = MappingProxyType({VtgMessage: "vtg", HdtMessage: "heading"})
+_TIMED = (GgaMessage, RmcMessage, GstMessage, GnsMessage, ZdaMessage, GbsMessage, AvrMessage, HprMessage)
+_UNTIMED = (VtgMessage, HdtMessage, ThsMessage, GsaMessage, GsvMessage)
+_KIND = MappingProxyType({
+    GgaMessage: "GGA", RmcMessage: "RMC", GstMessage: "GST", GnsMessage: "GNS", ZdaMessage: "ZDA",
+    GbsMessage: "GBS", AvrMessage: "AVR", HprMessage: "HPR", VtgMessage: "VTG", HdtMessage: "HDT",
+    ThsMessage: "THS", GsaMessage: "GSA", GsvMessage: "GSV",
+})
+_PART_OF = MappingProxyType({
+    "GGA": EpochPart.POSITION, "GNS": EpochPart.POSITION, "RMC": EpochPart.VELOCITY,
+    "VTG": EpochPart.VELOCITY, "GST": EpochPart.ACCURACY, "HDT": EpochPart.HEADING,
+    "THS": EpochPart.HEADING, "AVR": EpochPart.HEADING, "HPR": EpochPart.HEADING,
+    "GSA": EpochPart.SKY, "GSV": EpochPart.SKY, "ZDA": EpochPart.DATE, "GBS": EpochPart.INTEGRITY,
+})
+_GSA_SYSTEMS = MappingProxyType({1: "GP", 2: "GL", 3: "GA", 4: "GB", 5: "GQ", 6: "GI"})
+_SYSTEM_ALIASES = MappingProxyType({"BD": "GB"})
 
 
-def _parts_present(parts: dict[str, object]) -> frozenset[EpochPart]:
-    present = set()
-    if "gga" in parts:
-        present.add(EpochPart.POSITION)
-    if "rmc" in parts or "vtg" in parts:
-        present.add(EpochPart.VELOCITY)
-    if "gst" in parts:
-        present.add(EpochPart.ACCURACY)
-    if "heading" in parts:
-        present.add(EpochPart.HEADING)
-    return frozenset(present)
+def _token(message: object) -> _Token:
+    """What a sentence is within an epoch, from its own content: the same token
+    twice means a new epoch began. GSV carries its sequence number (the last
+    of a group is "end", so a group growing by one keeps its last token)."""
+    kind = _KIND[type(message)]
+    if isinstance(message, GsvMessage):
+        number = "end" if message.msg_num >= message.num_msgs else message.msg_num
+        return (kind, message.talker, message.signal_id, number)
+    if isinstance(message, GsaMessage):
+        # Without a system id (NMEA before 4.1) one talker may send several GSA
+        # per epoch (u-blox GNGSA per constellation): numbered as they come.
+        return (kind, message.talker, message.system_id) if message.system_id is not None else (
+            kind, message.talker, None, 0)
+    return (kind, getattr(message, "talker", "P"))
+
+
+def _repeats(o: _OpenEpoch, token: _Token, message: object) -> bool:
+    """Whether ``message`` is a second copy of a sentence the open epoch has,
+    i.e. the next epoch's. A GSA without system id repeats one with the same
+    talker when their satellites overlap (another constellation's GSA lists
+    other satellites; the next epoch's lists mostly the same ones)."""
+    if isinstance(message, GsaMessage) and message.system_id is None:
+        ids = set(message.sv_ids)
+        return bool(ids) and any(
+            isinstance(m, GsaMessage) and m.system_id is None and m.talker == message.talker
+            and ids & set(m.sv_ids) for m in o.msgs.values())
+    return token in o.msgs
+
+
+def _token_text(token: _Token) -> str:
+    kind, talker, *rest = token
+    if kind == "GSA" and rest[:2] == [None, 0]:
+        rest = []  # the first GSA of a talker without system ids
+    suffix = "".join(f":{r}" for r in rest if r is not None)
+    return f"{talker}{kind}{suffix}" if kind != "AVR" else "PTNL,AVR"
+
+
+def _seconds(t: dt.time) -> float:
+    return t.hour * 3600.0 + t.minute * 60.0 + t.second + t.microsecond / 1e6
 
 
 class EpochAssembler:
-    """Merge one epoch's GGA, RMC/VTG, GST and heading into a :class:`GnssEpoch`.
+    """Merge the sentences of one receiver epoch into one :class:`GnssEpoch`.
 
-    Rule (minimal latency, each epoch emitted once):
+    Epochs are known by their UTC time (docs/nmea.md, "Epoch assembly"):
 
-    - Timed sentences (GGA, RMC, GST, PTNL,AVR, HPR) carry the UTC time of day;
-      that time is the epoch key. A new key closes the open epoch.
-    - The open epoch is emitted the moment all ``required`` parts are in (for
-      u-blox order RMC, VTG, GGA that is on the GGA itself), else when the next
-      epoch's first timed sentence arrives, else on ``timeout_s`` (checked by
-      :meth:`feed` and :meth:`poll`). Without a GGA it is dropped.
-    - Untimed sentences (VTG, HDT) join the open epoch. If no epoch is open (it
-      was already emitted) or the open one already has that part, they wait for
-      the next epoch (receivers such as Hemisphere's send HDT *before* GGA),
-      and are discarded if none opens within ``timeout_s``.
-    - A sentence for an epoch already emitted is late and dropped.
-    - Sentences without UTC time (no fix yet) are ignored.
+    - Timed sentences (GGA, GNS, RMC, GST, ZDA, GBS, PTNL,AVR, HPR) carry the
+      epoch's UTC time of day, its key; untimed ones (VTG, HDT, THS, GSA, GSV)
+      join the open epoch, or open one that the next timed sentence names (a
+      receiver that sends HDT before GGA). Whatever the order, every sentence
+      of an epoch merges into that epoch.
+    - An epoch closes when the next epoch's first sentence arrives (a new UTC
+      time, a sentence the open epoch already has, or the learned first
+      sentence), when its learned last sentence arrives (minimal latency), when
+      the line falls silent for longer than a sentence takes at the line's
+      byte rate (before anything is learned), or, silent, one measured period
+      after its first sentence (the learned last sentence did not come).
+    - The assembler learns from the epochs themselves: the inter-epoch period
+      (the UTC times), and the sentence that usually comes first and last
+      (``learn_epochs`` epochs in a row). A sentence that comes after its
+      epoch was emitted is counted late and undoes what made the epoch close
+      early, so the next epochs wait for it again.
+    - An epoch needs a position (GGA or GNS) to be emitted. Sentences without a
+      UTC time (no fix yet) are ignored.
     """
 
     def __init__(self, params: EpochAssemblerParams | None = None) -> None:
         self._params = params or EpochAssemblerParams()
+        p = self._params
         self._open: _OpenEpoch | None = None
-        self._pending: dict[str, tuple[object, float]] = {}
-        self._last_key: dt.time | None = None
+        self._last_key: dt.time | None = None  # of the last closed epoch
+        self._last_close: tuple[str, float] | None = None  # (reason, its last sentence's time)
+        self._prev_key_s: float | None = None
+        self._periods: deque[float] = deque(maxlen=9)
+        self._lasts: deque[_Token] = deque(maxlen=p.learn_epochs)
+        self._firsts: deque[_Token] = deque(maxlen=p.learn_epochs)
+        self._sets: deque[frozenset[_Token]] = deque(maxlen=p.learn_epochs)
+        self._last_token: _Token | None = None
+        self._first_token: _Token | None = None
+        self._usual: frozenset[_Token] = frozenset()
+        self._extra_idle_s = 0.0
+        self._activity: float | None = None
         self._stats = EpochStats()
 
     @property
     def stats(self) -> EpochStats:
         return replace(self._stats)
 
+    # -- what has been learned ---------------------------------------------------------
+
+    @property
+    def period_s(self) -> float | None:
+        """The measured inter-epoch period (median of the last UTC steps)."""
+        if not self._periods:
+            return None
+        ordered = sorted(self._periods)
+        return ordered[len(ordered) // 2]
+
+    def idle_limit_s(self) -> float:
+        """Line silence that ends a burst: longer than the longest NMEA sentence
+        takes at the line's byte rate, plus the read latency (and whatever a
+        late sentence showed was missing)."""
+        p = self._params
+        return 1.5 * NMEA_MAX_SENTENCE_BYTES / p.byte_rate + p.read_latency_s + self._extra_idle_s
+
+    def max_wait_s(self) -> float:
+        """Longest an epoch stays open after its first sentence: one period
+        (by then the next epoch has begun) plus the idle limit."""
+        period = self.period_s or self._params.initial_period_s
+        return period + self.idle_limit_s()
+
+    @property
+    def learned(self) -> LearnedCycle:
+        return LearnedCycle(
+            period_s=self.period_s,
+            first=None if self._first_token is None else _token_text(self._first_token),
+            last=None if self._last_token is None else _token_text(self._last_token),
+            usual=tuple(sorted(_token_text(t) for t in self._usual)),
+            idle_limit_s=self.idle_limit_s(),
+            max_wait_s=self.max_wait_s(),
+        )
+
+    # -- input -------------------------------------------------------------------------
+
+    def activity(self, now: float) -> None:
+        """Bytes arrived on the line at ``now`` (any bytes: the line is busy)."""
+        if self._activity is None or now > self._activity:
+            self._activity = now
+
     def poll(self, now: float) -> list[GnssEpoch]:
-        """Emit the open epoch if its timeout has passed and it has its position.
+        """Close the open epoch once the line is idle (longer than a sentence
+        takes): at once if nothing is learned yet, else once a period has also
+        gone by since its first sentence (its learned last sentence did not come).
 
-        An epoch still waiting for its GGA is not closed by the timeout: a
-        late read (a loaded machine, a USB latency spike) must not lose the
-        epoch; it closes when its GGA or the next epoch's first sentence arrives.
-        """
-        out: list[GnssEpoch] = []
-        if (self._open is not None and "gga" in self._open.parts
-                and now - self._open.stamp >= self._params.timeout_s):
-            out.extend(self._close())
-        self._pending = {
-            slot: (msg, stamp)
-            for slot, (msg, stamp) in self._pending.items()
-            if now - stamp < self._params.timeout_s
-        }
-        return out
-
-    def feed(self, message: NmeaMessage, now: float) -> list[GnssEpoch]:
-        """Take one decoded message received at ``now`` (seconds, any clock)."""
-        out = self.poll(now)
-        timed_slot = _TIMED_SLOTS.get(type(message))
-        if timed_slot is not None:
-            out.extend(self._feed_timed(message, timed_slot, now))
-        elif type(message) in _UNTIMED_SLOTS:
-            out.extend(self._feed_untimed(message, _UNTIMED_SLOTS[type(message)], now))
-        # HDG and anything else is not part of a GNSS epoch.
-        out.extend(self._emit_if_ready())
-        return out
-
-    def _feed_timed(self, message: object, slot: str, now: float) -> list[GnssEpoch]:
-        key = getattr(message, "utc_time")
-        if key is None:
-            self._stats.untimed_dropped += 1
+        An epoch that has its UTC time but no position yet is not closed by
+        time: a late read (a loaded machine, a USB latency spike) must not lose
+        it; its GGA or the next epoch closes it. Untimed sentences that no
+        timed sentence claimed expire with the burst."""
+        o = self._open
+        if o is None:
             return []
-        out: list[GnssEpoch] = []
-        if self._open is None or self._open.key != key:
-            if key == self._last_key:
-                self._stats.late += 1  # its epoch is out already; keep the open one
-                return out
-            if self._open is not None:
-                out.extend(self._close())
-            self._open = _OpenEpoch(key=key, stamp=now)
-            self._adopt_pending(now)
-        self._open.parts[slot] = message
-        return out
-
-    def _feed_untimed(self, message: object, slot: str, now: float) -> list[GnssEpoch]:
-        out: list[GnssEpoch] = []
-        if self._open is not None and slot in self._open.parts:
-            # A second VTG/HDT means a new burst has begun.
-            out.extend(self._close())
-        if self._open is None:
-            self._pending[slot] = (message, now)
-        else:
-            self._open.parts[slot] = message
-        return out
-
-    def _adopt_pending(self, now: float) -> None:
-        assert self._open is not None
-        for slot, (message, stamp) in self._pending.items():
-            if now - stamp < self._params.timeout_s:
-                self._open.parts[slot] = message
-                self._open.stamp = min(self._open.stamp, stamp)
-        self._pending.clear()
-
-    def _emit_if_ready(self) -> list[GnssEpoch]:
-        if self._open is None:
+        since_activity = now - max(self._activity if self._activity is not None else o.last, o.last)
+        idle = since_activity >= self.idle_limit_s()
+        if o.key is None:
+            if idle:
+                self._open = None
+                self._stats.dropped_no_position += 1
             return []
-        if self._params.required <= _parts_present(self._open.parts):
-            return self._close()
+        if not _has_position(o):
+            return []
+        if not idle:
+            return []  # bytes still arriving: the burst is not over (a slow line)
+        if self._last_token is None or self._params.required:
+            return self._close("idle")
+        if now - o.stamp >= self.max_wait_s():
+            return self._close("timeout")  # the learned last sentence did not come
         return []
 
-    def _close(self) -> list[GnssEpoch]:
-        epoch, self._open = self._open, None
-        assert epoch is not None
-        self._last_key = epoch.key
-        if "gga" not in epoch.parts:
+    def feed(self, message: NmeaMessage, now: float, size: int = 0) -> list[GnssEpoch]:
+        """Take one decoded message received at ``now`` (seconds, any clock);
+        ``size`` is its length on the line (:meth:`NmeaDecoder.feed_sized`)."""
+        del size  # the byte rate bounds every sentence (idle_limit_s); lengths kept for callers
+        out = self.poll(now)
+        self.activity(now)
+        if isinstance(message, _TIMED):
+            key = message.utc_time
+            if key is None:
+                self._stats.untimed_dropped += 1
+                return out
+            if not self._join_timed(key, now, out):
+                return out
+        elif isinstance(message, _UNTIMED):
+            self._join_untimed(message, now, out)
+        else:
+            return out  # HDG and the like are not part of a GNSS epoch
+        o = self._open
+        assert o is not None
+        token = _token(message)
+        if isinstance(message, GsaMessage) and message.system_id is None:
+            token = (*token[:3], sum(1 for t in o.msgs if t[:3] == token[:3]))
+        elif token in o.msgs:
+            self._stats.duplicates += 1
+            return out
+        o.msgs[token] = message
+        o.tokens.append(token)
+        o.last = now
+        if self._ready(o):
+            out.extend(self._close("complete"))
+        return out
+
+    def _join_timed(self, key: dt.time, now: float, out: list[GnssEpoch]) -> bool:
+        o = self._open
+        if o is not None and o.key is not None and o.key != key:
+            out.extend(self._close("next"))
+            o = None
+        if o is not None and o.key is None:
+            if key == self._last_key:
+                # The untimed sentences that opened this were the emitted epoch's tail.
+                self._late(len(o.msgs) + 1)
+                self._open = None
+                return False
+            o.key = key
+            self._note_key(key)
+        if self._open is None:
+            if key == self._last_key:
+                self._late(1)
+                return False
+            self._open = _OpenEpoch(key=key, stamp=now, last=now)
+            self._note_key(key)
+        return True
+
+    def _join_untimed(self, message: object, now: float, out: list[GnssEpoch]) -> None:
+        o = self._open
+        token = _token(message)
+        if o is not None and o.msgs and (_repeats(o, token, message) or token == self._first_token):
+            out.extend(self._close("next"))
+        if self._open is None:
+            self._open = _OpenEpoch(key=None, stamp=now, last=now)
+
+    def _note_key(self, key: dt.time) -> None:
+        t = _seconds(key)
+        if self._prev_key_s is not None:
+            step = (t - self._prev_key_s) % 86400.0
+            if 0.0 < step <= 10.0:
+                self._periods.append(round(step, 6))
+        self._prev_key_s = t
+
+    def _late(self, count: int) -> None:
+        self._stats.late += count
+        if self._last_close is None:
+            return
+        reason, last_at = self._last_close
+        if reason == "complete" and self._last_token is not None:
+            # The learned last sentence is not the last: wait for natural ends again.
+            self._last_token = None
+            self._lasts.clear()
+            self._stats.unlearned += 1
+        elif reason == "idle" and self._activity is not None:
+            # The burst had a longer pause than the idle limit: allow for it.
+            gap = self._activity - last_at
+            self._extra_idle_s = min(max(self._extra_idle_s, gap - self.idle_limit_s() + self._extra_idle_s + 0.01),
+                                     1.0)
+            self._stats.unlearned += 1
+
+    def _ready(self, o: _OpenEpoch) -> bool:
+        if o.key is None or not _has_position(o):
+            return False
+        required = self._params.required
+        if required and required <= _parts_present(o):
+            return True
+        return self._last_token is not None and self._last_token in o.msgs
+
+    def _close(self, reason: str) -> list[GnssEpoch]:
+        o, self._open = self._open, None
+        assert o is not None
+        self._last_key = o.key
+        self._last_close = (reason, o.last)
+        if not _has_position(o) or o.key is None:
             self._stats.dropped_no_position += 1
             return []
-        complete = self._params.required <= _parts_present(epoch.parts)
+        complete = self._usual <= o.msgs.keys() and self._params.required <= _parts_present(o)
+        self._learn(o, natural=reason != "complete")
+        setattr(self._stats, f"closed_{reason}", getattr(self._stats, f"closed_{reason}") + 1)
         self._stats.emitted += 1
         if not complete:
             self._stats.incomplete += 1
-        return [_merge(epoch, complete)]
+        return [_merge(o, complete, reason)]
+
+    def _learn(self, o: _OpenEpoch, natural: bool) -> None:
+        n = self._params.learn_epochs
+        self._firsts.append(o.tokens[0])
+        if len(self._firsts) == n and len(set(self._firsts)) == 1:
+            self._first_token = self._firsts[0]
+        if not natural:
+            return
+        self._lasts.append(o.tokens[-1])
+        self._sets.append(frozenset(o.msgs))
+        if len(self._sets) == n:
+            self._usual = frozenset.intersection(*self._sets)
+        if len(self._lasts) == n and len(set(self._lasts)) == 1:
+            self._last_token = self._lasts[0]
 
 
-def _merge(epoch: _OpenEpoch, complete: bool) -> GnssEpoch:
-    gga = epoch.parts["gga"]
-    assert isinstance(gga, GgaMessage)
-    rmc = epoch.parts.get("rmc")
-    vtg = epoch.parts.get("vtg")
-    gst = epoch.parts.get("gst")
-    heading = epoch.parts.get("heading")
+def _has_position(o: _OpenEpoch) -> bool:
+    return any(t[0] in ("GGA", "GNS") for t in o.msgs)
+
+
+def _parts_present(o: _OpenEpoch) -> frozenset[EpochPart]:
+    return frozenset(_PART_OF[t[0]] for t in o.msgs)
+
+
+def _first_of(o: _OpenEpoch, kind: type) -> object | None:
+    for message in o.msgs.values():
+        if isinstance(message, kind):
+            return message
+    return None
+
+
+def _merge(o: _OpenEpoch, complete: bool, reason: str) -> GnssEpoch:
+    assert o.key is not None
+    gga = _first_of(o, GgaMessage)
+    gns = _first_of(o, GnsMessage)
+    rmc = _first_of(o, RmcMessage)
+    vtg = _first_of(o, VtgMessage)
+    gst = _first_of(o, GstMessage)
+    zda = _first_of(o, ZdaMessage)
+    gbs = _first_of(o, GbsMessage)
+    pos = gga if isinstance(gga, GgaMessage) else gns
+    assert isinstance(pos, (GgaMessage, GnsMessage))
     speed = course = None
     # RMC first: it is timed, so certainly of this epoch; VTG fills the gaps.
     if isinstance(rmc, RmcMessage) and rmc.valid:
@@ -1287,30 +1863,84 @@ def _merge(epoch: _OpenEpoch, complete: bool) -> GnssEpoch:
         course = vtg.course_true_deg if course is None else course
     heading_deg: float | None = None
     heading_quality: int | None = None
-    if isinstance(heading, HdtMessage):
-        heading_deg = heading.heading_deg
-    elif isinstance(heading, AvrMessage):
-        heading_deg, heading_quality = heading.yaw_deg, heading.quality
-    elif isinstance(heading, HprMessage):
-        heading_deg, heading_quality = heading.heading_deg, heading.quality
+    heading_source: str | None = None
+    # A dual-antenna heading with its own quality first, then HDT, then THS.
+    for kind in (AvrMessage, HprMessage, HdtMessage, ThsMessage):
+        h = _first_of(o, kind)
+        if h is None:
+            continue
+        if isinstance(h, AvrMessage) and h.yaw_deg is not None:
+            heading_deg, heading_quality, heading_source = h.yaw_deg, h.quality, "AVR"
+        elif isinstance(h, HprMessage) and h.heading_deg is not None:
+            heading_deg, heading_quality, heading_source = h.heading_deg, h.quality, "HPR"
+        elif isinstance(h, HdtMessage):
+            heading_deg, heading_source = h.heading_deg, "HDT"
+        elif isinstance(h, ThsMessage):
+            heading_deg, heading_quality, heading_source = h.heading_deg, h.quality, "THS"
+        if heading_deg is not None:
+            break
+    # Sky: DOPs and the satellites used from GSA, those in view from GSV.
+    gsas = [m for m in o.msgs.values() if isinstance(m, GsaMessage)]
+    gsvs = [m for m in o.msgs.values() if isinstance(m, GsvMessage)]
+    used: dict[str | None, set[int]] = {}
+    for g in gsas:
+        system = _GSA_SYSTEMS.get(g.system_id) if g.system_id is not None else None
+        used.setdefault(system, set()).update(g.sv_ids)
+    dops = next((g for g in gsas if g.pdop is not None or g.hdop is not None or g.vdop is not None), None)
+    fix_type = max((g.fix_type for g in gsas if g.fix_type is not None), default=None)
+    in_view: dict[str, int] = {}
+    seen: dict[tuple[str, int], SkyEntry] = {}
+    for g in gsvs:
+        system = _SYSTEM_ALIASES.get(g.talker, g.talker)
+        in_view[system] = max(in_view.get(system, 0), g.sats_in_view)
+        for sat in g.satellites:
+            is_used = sat.svid in used.get(system, ()) or sat.svid in used.get(None, ())
+            previous = seen.get((system, sat.svid))
+            snr = sat.snr_dbhz
+            if previous is not None and previous.snr_dbhz is not None and (snr is None or previous.snr_dbhz > snr):
+                snr = previous.snr_dbhz  # the strongest signal of the satellite
+            seen[(system, sat.svid)] = SkyEntry(system, sat.svid, sat.elevation_deg, sat.azimuth_deg, snr, is_used)
+    date = rmc.utc_date if isinstance(rmc, RmcMessage) and rmc.utc_date is not None else None
+    if date is None and isinstance(zda, ZdaMessage):
+        date = zda.utc_date
+    is_gst = isinstance(gst, GstMessage)
+    is_gbs = isinstance(gbs, GbsMessage)
     return GnssEpoch(
-        stamp=epoch.stamp,
-        utc_time=epoch.key,
-        utc_date=rmc.utc_date if isinstance(rmc, RmcMessage) else None,
-        lat_deg=gga.lat_deg,
-        lon_deg=gga.lon_deg,
-        alt_m=gga.alt_m,
-        geoid_separation_m=gga.geoid_separation_m,
-        quality=gga.quality,
-        sats=gga.sats,
-        hdop=gga.hdop,
-        diff_age_s=gga.diff_age_s,
+        stamp=o.stamp,
+        utc_time=o.key,
+        utc_date=date,
+        lat_deg=pos.lat_deg,
+        lon_deg=pos.lon_deg,
+        alt_m=pos.alt_m,
+        geoid_separation_m=pos.geoid_separation_m,
+        quality=pos.quality,
+        sats=pos.sats,
+        hdop=pos.hdop if pos.hdop is not None else (dops.hdop if dops is not None else None),
+        diff_age_s=pos.diff_age_s,
         speed_mps=speed,
         course_deg=course,
-        sigma_lat_m=gst.sigma_lat_m if isinstance(gst, GstMessage) else None,
-        sigma_lon_m=gst.sigma_lon_m if isinstance(gst, GstMessage) else None,
-        sigma_alt_m=gst.sigma_alt_m if isinstance(gst, GstMessage) else None,
+        sigma_lat_m=gst.sigma_lat_m if is_gst else None,
+        sigma_lon_m=gst.sigma_lon_m if is_gst else None,
+        sigma_alt_m=gst.sigma_alt_m if is_gst else None,
         heading_deg=heading_deg,
         heading_quality=heading_quality,
         complete=complete,
+        gns_modes=gns.modes if isinstance(gns, GnsMessage) else None,
+        rms_m=gst.rms_m if is_gst else None,
+        sigma_major_m=gst.semi_major_m if is_gst else None,
+        sigma_minor_m=gst.semi_minor_m if is_gst else None,
+        sigma_orientation_deg=gst.orientation_deg if is_gst else None,
+        pdop=dops.pdop if dops is not None else None,
+        vdop=dops.vdop if dops is not None else None,
+        fix_type=fix_type,
+        sats_used=sum(len(ids) for ids in used.values()) if gsas else None,
+        sats_in_view=sum(in_view.values()) if gsvs else None,
+        satellites=tuple(seen.values()),
+        integrity_lat_m=gbs.err_lat_m if is_gbs else None,
+        integrity_lon_m=gbs.err_lon_m if is_gbs else None,
+        integrity_alt_m=gbs.err_alt_m if is_gbs else None,
+        integrity_failed_svid=gbs.failed_svid if is_gbs else None,
+        heading_source=heading_source,
+        sentences=tuple(_token_text(t) for t in o.tokens),
+        closed_by=reason,
     )

@@ -68,6 +68,11 @@ SERVICES = ("router", "gnss", "compass", "navigator", "steering", "bridge-can", 
 OWNERS: dict[Signal, frozenset[str]] = {
     Signal.GNSS_FIX: frozenset({"gnss"}),
     Signal.GNSS_HEADING: frozenset({"gnss"}),
+    # gnss/* is the gnss login's: rowpilot ntrip (gnss/rtcm, gnss/corrections) has
+    # no login of its own yet and runs under it.
+    Signal.GNSS_SKY: frozenset({"gnss"}),
+    Signal.GNSS_RTCM: frozenset({"gnss"}),
+    Signal.GNSS_CORRECTIONS: frozenset({"gnss"}),
     Signal.COMPASS_ATTITUDE: frozenset({"compass"}),
     Signal.NAV_STATE: frozenset({"navigator"}),
     Signal.NAV_STEER_REQUEST: frozenset({"navigator"}),

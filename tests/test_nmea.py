@@ -28,7 +28,9 @@ from rowpilot.protocol.nmea import (
     EpochPart,
     GgaMessage,
     GgaQuality,
+    GsaMessage,
     GstMessage,
+    GsvMessage,
     HdgMessage,
     HdtMessage,
     HprMessage,
@@ -445,7 +447,7 @@ def test_hpr_fields() -> None:
 
 
 def test_unsupported_sentences_are_none() -> None:
-    assert decode_sentence(b"$GPGSV,1,1,00,1*64") is None
+    assert decode_sentence(build_sentence("GPGLL,5327.04024,N,00214.41560,W,102929.00,A,A")) is None
     assert decode_sentence(b"!AIVDM,1,1,,A,13aEOK?P00PD2wVMdLDRhgvL289?,0*26") is None
     # Unicore secondary-antenna variants must not pass for the primary position.
     assert decode_sentence(
@@ -513,7 +515,7 @@ def test_decoder_counts_every_failure_class() -> None:
         build_sentence(GGA)
         + b"$GPHDT,274.07,T*04\r\n"  # bad checksum
         + b"$GPHDT,274.07,T\r\n"  # missing checksum
-        + build_sentence("GPGSV,1,1,00,1")  # unknown
+        + build_sentence("GPGLL,,,,,,V,N")  # unknown
         + build_sentence("GPHDT,abc,T")  # malformed
         + build_sentence("GPHDT,400.0,T")  # out of range
         + b"\xb5\x62\x01\x07"  # 4 garbage bytes
@@ -562,13 +564,18 @@ def test_golden_ublox_m7() -> None:
     vtg = next(m for m in messages if isinstance(m, VtgMessage))
     assert vtg.speed_mps == pytest.approx(0.506 / 3.6)
     stats = decoder.stats
-    assert (stats.sentences, stats.decoded, stats.unknown, stats.garbage_bytes) == (17, 4, 13, 0)
+    assert (stats.sentences, stats.decoded, stats.unknown, stats.garbage_bytes) == (17, 9, 8, 0)  # GLL, TXT...
+    gsa = next(m for m in messages if isinstance(m, GsaMessage))
+    assert (gsa.fix_type, gsa.pdop, gsa.hdop, gsa.vdop) == (3, 2.36, 1.16, 2.05)
 
 
 def test_golden_ublox_nmea4_mixed_sentences() -> None:
     messages, decoder = decode_file("ublox_nmea4.log")
-    kinds = [type(m).__name__ for m in messages]
-    assert kinds == ["RmcMessage", "VtgMessage", "GgaMessage", "GstMessage", "GgaMessage", "HdtMessage", "HdgMessage"]
+    kinds = [type(m).__name__.removesuffix("Message") for m in messages]
+    assert kinds == ["Rmc", "Vtg", "Gns", "Gga"] + ["Gsa"] * 4 + ["Gsv"] * 8 + [
+        "Gst", "Zda", "Gbs", "Gsv", "Gga", "Gbs", "Gbs", "Hdt", "Hdg"]
+    messages = [m for m in messages if isinstance(m, (RmcMessage, VtgMessage, GgaMessage, GstMessage, HdtMessage,
+                                                         HdgMessage))]
     gst = messages[3]
     assert gst == GstMessage("GN", dt.time(10, 36, 7), 38.0, 60.0, 38.0, 89.0, 15.0, 24.0, 31.0)
     assert messages[4].talker == "IN"  # INS talker, same sentence
@@ -580,7 +587,7 @@ def test_golden_ublox_nmea4_mixed_sentences() -> None:
 
 def test_golden_ublox_startup_without_fix() -> None:
     messages, _ = decode_file("ublox_nofix_startup.log")
-    rmc, vtg, gga = messages
+    rmc, vtg, gga = messages[:3]
     assert isinstance(rmc, RmcMessage) and not rmc.valid and rmc.mode == "N"
     assert isinstance(vtg, VtgMessage) and vtg.speed_mps is None
     assert isinstance(gga, GgaMessage) and gga.quality == GgaQuality.INVALID and gga.hdop == 99.99
@@ -621,7 +628,7 @@ def test_golden_unicore_um981() -> None:
 
 def test_golden_bad_checksum_capture() -> None:
     messages, decoder = decode_file("ublox_badck.log")
-    assert [type(m) for m in messages] == [RmcMessage, GgaMessage]
+    assert [type(m) for m in messages] == [RmcMessage, GgaMessage] + [GsaMessage] * 4 + [GsvMessage]
     assert decoder.stats.bad_checksum == 1  # "$GNVTG,...*3)"
 
 
@@ -659,28 +666,70 @@ def feed_all(assembler: EpochAssembler, timed: list[tuple[float, object]]) -> li
     return [e for t, m in timed for e in assembler.feed(m, t)]
 
 
-def test_ublox_order_emits_on_gga_with_minimal_latency() -> None:
+def tod(base: str, step_s: float) -> str:
+    """hhmmss.ss of ``base`` (hhmmss.ss) plus ``step_s`` seconds."""
+    t = dt.datetime.combine(dt.date(2021, 3, 7), dt.datetime.strptime(base, "%H%M%S.%f").time())
+    t += dt.timedelta(seconds=step_s)
+    return t.strftime("%H%M%S.") + f"{t.microsecond // 10000:02d}"
+
+
+def bursts(bodies: list[str], n: int, period_s: float = 0.1, spacing_s: float = 0.005, t0: float = 10.0,
+           k0: int = 0):
+    """``n`` epochs of ``bodies`` (times rewritten per epoch: epoch k at 10:29:29 + k
+    periods, received from ``t0`` on), as (stamp, message)."""
+    out = []
+    for k in range(k0, k0 + n):
+        hhmmss = tod("102929.00", k * period_s)
+        for i, body in enumerate(bodies):
+            timed = not body[2:5] in ("VTG", "HDT", "THS", "GSA", "GSV")
+            out.append((t0 + (k - k0) * period_s + i * spacing_s, msg(at(hhmmss, body) if timed else body)))
+    return out
+
+
+def test_first_epoch_waits_for_the_line_to_fall_silent() -> None:
     assembler = EpochAssembler()
-    assert assembler.feed(msg(RMC), 10.00) == []
-    assert assembler.feed(msg(VTG), 10.01) == []
-    (epoch,) = assembler.feed(msg(GGA), 10.02)
-    assert epoch.stamp == 10.00 and epoch.complete
+    assert feed_all(assembler, [(10.00, msg(RMC)), (10.01, msg(VTG)), (10.02, msg(GGA)), (10.03, msg(GST))]) == []
+    assert assembler.poll(10.03 + assembler.idle_limit_s() - 0.001) == []
+    (epoch,) = assembler.poll(10.03 + assembler.idle_limit_s())
+    assert epoch.stamp == 10.00 and epoch.closed_by == "idle"
     assert epoch.quality == GgaQuality.RTK_FIXED and epoch.sats == 12
     assert epoch.lat_deg == pytest.approx(53 + 27.04024 / 60, abs=1e-9)
     assert epoch.course_deg == 54.7 and epoch.ellipsoid_height_m == pytest.approx(84.8)
-    # Sentences of the same epoch after emission are late.
-    assert assembler.feed(msg(GST), 10.03) == []
-    assert assembler.stats.late == 1
+    assert (epoch.sigma_lat_m, epoch.sigma_lon_m, epoch.sigma_alt_m) == (0.021, 0.022, 0.030)
+    assert epoch.sentences == ("GPRMC", "GPVTG", "GPGGA", "GPGST")
 
 
-def test_gga_first_emits_on_velocity() -> None:
+def test_learned_last_sentence_emits_at_once() -> None:
+    assembler = EpochAssembler()
+    timed = bursts([RMC, VTG, GGA, GST], 5)
+    epochs = feed_all(assembler, timed[:16])  # four epochs fed, three closed by the silence after them
+    assert [e.closed_by for e in epochs] == ["idle", "idle", "idle", "complete"]
+    assert assembler.learned.last == "GPGST" and assembler.learned.first == "GPRMC"
+    assert assembler.period_s == pytest.approx(0.1)
+    (epoch,) = feed_all(assembler, timed[16:])
+    assert epoch.stamp == timed[16][0] and epoch.complete and epoch.sigma_lat_m == 0.021
+
+
+def test_sentence_after_an_early_emission_is_late_and_unlearns_the_last() -> None:
+    assembler = EpochAssembler()
+    epochs = feed_all(assembler, bursts([RMC, VTG, GGA], 4))
+    assert epochs[-1].closed_by == "complete"
+    assert assembler.feed(msg(at(tod("102929.00", 0.3), GST)), 10.32) == []  # GST now follows the GGA
+    assert assembler.stats.late == 1 and assembler.learned.last is None
+    more = feed_all(assembler, bursts([RMC, VTG, GGA, GST], 2, t0=10.4, k0=4))
+    more += assembler.poll(11.0)
+    assert [e.sigma_lat_m for e in more] == [0.021, 0.021]  # waited for the GST again
+
+
+def test_gga_first_then_velocity() -> None:
     assembler = EpochAssembler()
     assert assembler.feed(msg(GGA), 5.0) == []
-    (epoch,) = assembler.feed(msg(VTG), 5.01)  # untimed VTG joins the open epoch
+    assert assembler.feed(msg(VTG), 5.01) == []  # untimed VTG joins the open epoch
+    (epoch,) = assembler.poll(6.0)
     assert epoch.speed_mps == pytest.approx(0.506 / 3.6) and epoch.course_deg == 54.7
 
 
-def test_required_accuracy_and_heading_wait_for_gst_and_hdt() -> None:
+def test_required_parts_emit_at_once() -> None:
     params = EpochAssemblerParams(
         required=frozenset({EpochPart.POSITION, EpochPart.VELOCITY, EpochPart.ACCURACY, EpochPart.HEADING})
     )
@@ -688,67 +737,76 @@ def test_required_accuracy_and_heading_wait_for_gst_and_hdt() -> None:
     assert feed_all(assembler, [(1.0, msg(RMC)), (1.01, msg(GGA)), (1.02, msg(GST))]) == []
     (epoch,) = assembler.feed(msg(HDT), 1.03)
     assert (epoch.sigma_lat_m, epoch.sigma_lon_m, epoch.sigma_alt_m) == (0.021, 0.022, 0.030)
-    assert epoch.heading_deg == 274.07 and epoch.heading_quality is None
+    assert epoch.heading_deg == 274.07 and epoch.heading_quality is None and epoch.closed_by == "complete"
 
 
-def test_hemisphere_order_hdt_before_gga_joins_the_next_epoch() -> None:
-    params = EpochAssemblerParams(required=frozenset({EpochPart.POSITION, EpochPart.VELOCITY, EpochPart.HEADING}))
-    assembler = EpochAssembler(params)
-    burst1 = [(0.00, msg(HDT)), (0.01, msg(GGA)), (0.02, msg(VTG)), (0.03, msg(RMC))]
-    (epoch,) = feed_all(assembler, burst1)
-    assert epoch.heading_deg == 274.07 and epoch.stamp == 0.00  # stamped by the HDT
-    assert assembler.stats.late == 1  # the RMC after emission
-    burst2 = [(0.10, msg("GPHDT,275.00,T")), (0.11, msg(at("102929.10", GGA))), (0.12, msg(VTG))]
-    (epoch2,) = feed_all(assembler, burst2)
-    assert epoch2.heading_deg == 275.0 and epoch2.utc_time == dt.time(10, 29, 29, 100000)
+def test_hemisphere_order_hdt_before_gga_joins_its_epoch() -> None:
+    assembler = EpochAssembler()
+    epochs = feed_all(assembler, bursts(["GPHDT,275.00,T", GGA, VTG, RMC, GST], 5))
+    epochs += assembler.poll(20.0)
+    assert len(epochs) == 5 and all(e.heading_deg == 275.0 for e in epochs)
+    assert [e.stamp for e in epochs] == [pytest.approx(10.0 + 0.1 * k) for k in range(5)]  # stamped by the HDT
+    assert assembler.learned.first == "GPHDT" and assembler.stats.late == 0
+
+
+def test_saturated_line_keeps_a_trailing_vtg_in_its_epoch() -> None:
+    # 9600 baud, 10 Hz, bursts back to back: no silence between epochs.
+    assembler = EpochAssembler(EpochAssemblerParams(baud=9600))
+    epochs = feed_all(assembler, bursts([RMC, GGA, GST, VTG], 6, spacing_s=0.025))
+    epochs += assembler.poll(20.0)
+    assert len(epochs) == 6 and all(e.sentences == ("GPRMC", "GPGGA", "GPGST", "GPVTG") for e in epochs)
+    assert [e.closed_by for e in epochs] == ["next"] * 3 + ["complete"] * 3 and assembler.stats.late == 0
 
 
 def test_heading_from_avr_carries_its_quality() -> None:
-    params = EpochAssemblerParams(required=frozenset({EpochPart.POSITION, EpochPart.HEADING}))
-    assembler = EpochAssembler(params)
+    assembler = EpochAssembler()
     assert assembler.feed(msg(GGA), 2.0) == []
-    (epoch,) = assembler.feed(msg(AVR), 2.01)
+    assert assembler.feed(msg(AVR), 2.01) == []
+    (epoch,) = assembler.poll(3.0)
     assert epoch.heading_deg == pytest.approx(274.0712) and epoch.heading_quality == GgaQuality.RTK_FIXED
+    assert epoch.heading_source == "AVR"
 
 
 def test_gga_alone_is_emitted_when_the_next_epoch_starts() -> None:
     assembler = EpochAssembler()
     assert assembler.feed(msg(GGA), 1.0) == []
-    (epoch,) = assembler.feed(msg(at("102929.10", GGA)), 1.1)
-    assert epoch.utc_time == dt.time(10, 29, 29) and not epoch.complete and epoch.speed_mps is None
+    (epoch,) = assembler.feed(msg(at("102929.10", GGA)), 1.02)
+    assert epoch.utc_time == dt.time(10, 29, 29) and epoch.closed_by == "next" and epoch.speed_mps is None
+
+
+def test_learned_epoch_missing_its_last_sentence_closes_after_a_period() -> None:
+    assembler = EpochAssembler()
+    feed_all(assembler, bursts([RMC, GGA, GST], 4))
+    assert assembler.learned.last == "GPGST"
+    assert feed_all(assembler, bursts([RMC, GGA], 1, t0=10.4, k0=4)) == []  # no GST this time
+    assert assembler.poll(10.4 + assembler.idle_limit_s() + 0.001) == []  # does not close before the usual last
+    (epoch,) = assembler.poll(10.4 + assembler.max_wait_s() + 1e-6)
+    assert epoch.closed_by == "timeout" and not epoch.complete and epoch.sigma_lat_m is None
     assert assembler.stats.incomplete == 1
 
 
-def test_gga_alone_is_emitted_on_timeout() -> None:
-    assembler = EpochAssembler(EpochAssemblerParams(timeout_s=0.05))
-    assert assembler.feed(msg(GGA), 1.0) == []
-    assert assembler.poll(1.04) == []
-    (epoch,) = assembler.poll(1.05)
-    assert epoch.stamp == 1.0 and not epoch.complete
-    assert assembler.poll(2.0) == []  # once only
-
-
-def test_epoch_without_gga_is_dropped() -> None:
+def test_epoch_without_position_is_dropped() -> None:
     assembler = EpochAssembler()
     assert assembler.feed(msg(RMC), 1.0) == []
     assert assembler.feed(msg(at("102930.00", RMC)), 2.0) == []
     assert assembler.stats.dropped_no_position == 1
 
 
-def test_second_untimed_sentence_closes_the_open_epoch() -> None:
-    assembler = EpochAssembler(EpochAssemblerParams(required=frozenset({EpochPart.POSITION, EpochPart.HEADING})))
+def test_repeated_untimed_sentence_starts_the_next_epoch() -> None:
+    assembler = EpochAssembler()
     assert assembler.feed(msg(GGA), 1.0) == []
     assert assembler.feed(msg(VTG), 1.01) == []
-    (epoch,) = assembler.feed(msg("GPVTG,60.0,T,,M,1.0,N,1.852,K,A"), 1.05)  # next burst's VTG
-    assert epoch.course_deg == 54.7
-    (epoch2,) = feed_all(assembler, [(1.06, msg(at("102929.10", GGA))), (1.07, msg(HDT))])
-    assert epoch2.course_deg == 60.0  # the pending VTG joined the next epoch
+    (epoch,) = assembler.feed(msg("GPVTG,60.0,T,,M,1.0,N,1.852,K,A"), 1.02)  # next burst's VTG
+    assert epoch.course_deg == 54.7 and epoch.closed_by == "next"
+    assert assembler.feed(msg(at("102929.10", GGA)), 1.03) == []
+    (epoch2,) = assembler.poll(2.0)
+    assert epoch2.course_deg == 60.0  # the VTG opened the next epoch
 
 
-def test_pending_untimed_sentence_expires() -> None:
-    assembler = EpochAssembler(EpochAssemblerParams(timeout_s=0.05))
+def test_untimed_sentences_nobody_claims_expire_with_the_burst() -> None:
+    assembler = EpochAssembler()
     assert assembler.feed(msg(VTG), 1.0) == []
-    assert assembler.feed(msg(GGA), 1.2) == []  # the VTG is too old to join
+    assert assembler.feed(msg(GGA), 1.2) == []  # the VTG belonged to no epoch
     (epoch,) = assembler.poll(1.3)
     assert epoch.speed_mps is None
 
@@ -757,7 +815,8 @@ def test_invalid_rmc_gives_no_velocity_but_vtg_still_can() -> None:
     assembler = EpochAssembler()
     void = "GPRMC,102929.00,V,5327.04024,N,00214.41560,W,,,070321,,,N"
     assert assembler.feed(msg(void), 1.0) == []
-    (epoch,) = assembler.feed(msg(GGA), 1.01)  # RMC counts as the velocity part
+    assert assembler.feed(msg(GGA), 1.01) == []
+    (epoch,) = assembler.poll(2.0)
     assert epoch.speed_mps is None and epoch.course_deg is None
 
 
@@ -765,7 +824,15 @@ def test_assembler_params_are_validated() -> None:
     with pytest.raises(ValueError):
         EpochAssemblerParams(required=frozenset({EpochPart.VELOCITY}))
     with pytest.raises(ValueError):
-        EpochAssemblerParams(timeout_s=0.0)
+        EpochAssemblerParams(baud=0)
+    with pytest.raises(ValueError):
+        EpochAssemblerParams(initial_period_s=0.0)
+
+
+def test_idle_limit_follows_the_baud_rate() -> None:
+    slow = EpochAssembler(EpochAssemblerParams(baud=4800, read_latency_s=0.0)).idle_limit_s()
+    fast = EpochAssembler(EpochAssemblerParams(baud=115200, read_latency_s=0.0)).idle_limit_s()
+    assert slow == pytest.approx(1.5 * 82 / 480) and fast == pytest.approx(1.5 * 82 / 11520)
 
 
 def test_hdg_is_not_part_of_an_epoch() -> None:
@@ -1039,18 +1106,17 @@ def test_time_and_date_edge_values(fast: bool) -> None:
 
 
 def test_epoch_waiting_for_its_gga_survives_a_late_read():
-    """A read delayed past the timeout (loaded machine) must not drop the epoch."""
-    from rowpilot.protocol.nmea import EpochAssembler, EpochAssemblerParams, NmeaDecoder, build_sentence
-
+    """A read delayed past the timeouts (loaded machine) must not drop the epoch."""
     dec = NmeaDecoder()
-    asm = EpochAssembler(EpochAssemblerParams(timeout_s=0.05))
+    asm = EpochAssembler()
     rmc = build_sentence("GNRMC,120000.00,A,4000.00000,N,01600.00000,E,1.0,90.0,131226,,,R,V")
     gga = build_sentence("GNGGA,120000.00,4000.00000,N,01600.00000,E,4,12,0.7,50.0,M,0.0,M,1.0,0001")
     out = []
-    for msg in dec.feed(rmc):
-        out += asm.feed(msg, 100.0)
-    out += asm.poll(100.2)  # the GGA is 200 ms late
+    for message in dec.feed(rmc):
+        out += asm.feed(message, 100.0)
+    out += asm.poll(102.0)  # the GGA is 2 s late
     assert out == []
-    for msg in dec.feed(gga):
-        out += asm.feed(msg, 100.21)
-    assert len(out) == 1 and out[0].quality == 4 and out[0].complete
+    for message in dec.feed(gga):
+        out += asm.feed(message, 102.01)
+    out += asm.poll(103.0)
+    assert len(out) == 1 and out[0].quality == 4 and out[0].speed_mps is not None

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from rowpilot.protocol.angles import wrap_heading_deg
 from rowpilot.protocol.geodesy import LocalFrame
-from rowpilot.protocol.messages import GgaFixQuality, GnssFix, GnssHeading
+from rowpilot.protocol.messages import GgaFixQuality, GnssFix, GnssHeading, GnssSky, SkySatellite
 from rowpilot.protocol.nmea import GnssEpoch
 
 
@@ -25,6 +25,19 @@ class GnssParams:
     origin_lon_deg: float = math.nan
     origin_alt_m: float = 0.0  # ellipsoidal
     antenna: str = "primary"
+
+
+def is_fix(epoch: GnssEpoch) -> bool:
+    """Whether an epoch's position is a fix to publish: a position, a quality
+    that is neither invalid (0) nor simulator mode (8, NMEA's "simulation": no
+    real measurement), and not a solution from no satellites at all (quality 1
+    with 0 satellites: a receiver coasting on its last position). Unknown
+    satellite count (an empty field) is not zero."""
+    if epoch.lat_deg is None or epoch.lon_deg is None:
+        return False
+    if epoch.quality in (GgaFixQuality.INVALID, GgaFixQuality.SIMULATION):
+        return False
+    return epoch.sats != 0
 
 
 def _seconds_of_day(t: dt.time) -> float:
@@ -44,17 +57,42 @@ class GnssCore:
         return h if h is not None else epoch.alt_m
 
     def convert(self, epoch: GnssEpoch) -> tuple[GnssFix | None, GnssHeading | None]:
-        """The messages of one epoch (a fix needs a position; a heading needs one)."""
+        """The messages of one epoch (a fix needs a position that is a fix,
+        :func:`is_fix`; a heading needs a heading)."""
         fix = None
-        if epoch.lat_deg is not None and epoch.lon_deg is not None:
+        if is_fix(epoch):
             fix = self._fix(epoch)
         heading = None
         if epoch.heading_deg is not None:
-            # HDT has no quality of its own: it is as good as the epoch's fix.
-            quality = epoch.heading_quality if epoch.heading_quality is not None else epoch.quality
+            # HDT has no quality of its own: it is as good as the epoch's fix, and
+            # no better than none when the epoch is no fix (simulator, 0 satellites).
+            quality = epoch.heading_quality if epoch.heading_quality is not None else (
+                epoch.quality if fix is not None else GgaFixQuality.INVALID)
+            if quality == GgaFixQuality.SIMULATION:
+                quality = GgaFixQuality.INVALID
             heading = GnssHeading(stamp=epoch.stamp, heading_deg=wrap_heading_deg(epoch.heading_deg), quality=quality,
-                                  source="receiver")
+                                  source=f"receiver:{epoch.heading_source}" if epoch.heading_source else "receiver")
         return fix, heading
+
+    def sky(self, epoch: GnssEpoch) -> GnssSky | None:
+        """gnss/sky for an epoch that carried GSA or GSV, else None."""
+        if epoch.sats_in_view is None and epoch.sats_used is None and epoch.pdop is None:
+            return None
+        return GnssSky(
+            stamp=epoch.stamp,
+            utc_tod_s=_seconds_of_day(epoch.utc_time),
+            sats_in_view=epoch.sats_in_view,
+            sats_used=epoch.sats_used,
+            fix_type=epoch.fix_type,
+            pdop=epoch.pdop,
+            hdop=epoch.hdop,
+            vdop=epoch.vdop,
+            satellites=tuple(
+                SkySatellite(system=s.system, svid=s.svid, elevation_deg=s.elevation_deg, azimuth_deg=s.azimuth_deg,
+                             snr_dbhz=s.snr_dbhz, used=s.used)
+                for s in epoch.satellites
+            ),
+        )
 
     def _fix(self, epoch: GnssEpoch) -> GnssFix:
         assert epoch.lat_deg is not None and epoch.lon_deg is not None
@@ -74,9 +112,9 @@ class GnssCore:
             stamp=epoch.stamp,
             lat_deg=epoch.lat_deg,
             lon_deg=epoch.lon_deg,
-            alt_m=epoch.alt_m if epoch.alt_m is not None else 0.0,
+            alt_m=epoch.alt_m,
             quality=epoch.quality,
-            sats=epoch.sats or 0,
+            sats=epoch.sats if epoch.sats is not None else 0,
             hdop=epoch.hdop,
             east_m=east,
             north_m=north,
@@ -90,4 +128,14 @@ class GnssCore:
             sigma_north_m=epoch.sigma_lat_m,
             sigma_up_m=epoch.sigma_alt_m,
             antenna=self.params.antenna,
+            pdop=epoch.pdop,
+            vdop=epoch.vdop,
+            sats_in_view=epoch.sats_in_view,
+            sigma_major_m=epoch.sigma_major_m,
+            sigma_minor_m=epoch.sigma_minor_m,
+            sigma_orientation_deg=epoch.sigma_orientation_deg,
+            integrity_north_m=epoch.integrity_lat_m,
+            integrity_east_m=epoch.integrity_lon_m,
+            integrity_up_m=epoch.integrity_alt_m,
+            modes=epoch.gns_modes,
         )

@@ -15,7 +15,7 @@ import dataclasses
 import logging
 
 from rowpilot.protocol.keys import Signal
-from rowpilot.protocol.nmea import EpochAssembler, EpochAssemblerParams, EpochPart, NmeaDecoder
+from rowpilot.protocol.nmea import EpochAssembler, EpochAssemblerParams, NmeaDecoder
 from rowpilot.services.gnss.core import GnssCore, GnssParams
 from rowpilot.services.runtime.serial_link import SerialLink, SerialSettings
 from rowpilot.services.runtime.config import VehicleConfig, replace_section
@@ -48,19 +48,24 @@ def _export(ctx: ServiceContext, decoder: NmeaDecoder, assembler: EpochAssembler
             ctx.diag.decode_errors[f"nmea_{name}"] = value
     for name, value in dataclasses.asdict(assembler.stats).items():
         ctx.diag.counters[f"epochs_{name}"] = value
+    period = assembler.period_s
+    if period is not None:
+        ctx.diag.counters["epoch_period_ms"] = round(period * 1000)
 
 
 async def main(ctx: ServiceContext) -> None:
     g = ctx.config.gnss
     core = GnssCore(GnssParams(origin_lat_deg=g.origin_lat_deg, origin_lon_deg=g.origin_lon_deg,
                                origin_alt_m=g.origin_alt_m))
-    # Emit as soon as position and velocity of an epoch are in; a receiver's
-    # epoch takes well under 1/rate, so the timeout is half a period.
-    assembler = EpochAssembler(EpochAssemblerParams(required=frozenset({EpochPart.POSITION, EpochPart.VELOCITY}),
-                                                    timeout_s=min(0.5 / g.rate_hz, 0.2)))
+    # Epochs by UTC time, closed as the receiver's own cycle says (learned
+    # period and sentence set; the line's byte rate bounds a sentence's time):
+    # docs/nmea.md "Epoch assembly". The service's poll adds to the read latency.
+    # (The configured rate_hz is not trusted for timing: the period is measured.)
+    assembler = EpochAssembler(EpochAssemblerParams(baud=g.baud, read_latency_s=POLL_PERIOD_S + 0.01))
     decoder = NmeaDecoder()
     fix_pub = ctx.bus.publisher(ctx.keys.key(Signal.GNSS_FIX))
     heading_pub = ctx.bus.publisher(ctx.keys.key(Signal.GNSS_HEADING))
+    sky_pub = ctx.bus.publisher(ctx.keys.key(Signal.GNSS_SKY))
     origin_logged = False
 
     def publish(epochs) -> None:
@@ -74,14 +79,20 @@ async def main(ctx: ServiceContext) -> None:
                     log.info("gnss: local origin set to the first RTK-fixed position %.9f, %.9f",
                              fix.lat_deg, fix.lon_deg)
                     origin_logged = True
+            else:
+                ctx.diag.count("epochs_not_fix")
             if heading is not None:
                 heading_pub.send(heading)
                 ctx.diag.tick("gnss/heading", epoch.stamp)
+            sky = core.sky(epoch)
+            if sky is not None:
+                sky_pub.send(sky)
 
     def on_data(data: bytes, stamp: float) -> None:
         # The hot path: bytes -> sentences -> epoch -> put, nothing else.
-        for msg in decoder.feed(data):
-            publish(assembler.feed(msg, stamp))
+        assembler.activity(stamp)
+        for msg, size in decoder.feed_sized(data):
+            publish(assembler.feed(msg, stamp, size))
 
     def on_state(up: bool, why: str) -> None:
         ctx.diag.status = "ok" if up else "device_lost"
