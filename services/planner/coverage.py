@@ -51,7 +51,7 @@ from shapely.geometry import LineString, MultiPolygon, Point, Polygon, box
 from rowpilot.protocol.messages import VehicleKind
 from rowpilot.services.navigator.paths import Path, PathSegment, Segment, SegmentKind
 from rowpilot.services.planner.boundary import Field, _parts
-from rowpilot.services.planner.turns import Builder, TurnKind, dubins, swath_turn, turn_kind_for
+from rowpilot.services.planner.turns import Builder, TurnKind, dubins, swath_turn, turn_kind_for, turn_length
 from rowpilot.services.runtime.errors import ServiceError
 
 __all__ = ["CoverageError", "CoveragePlan", "PlannerParams", "Swath", "VehicleSpec", "baseline_params",
@@ -230,7 +230,7 @@ def _strips(inner, angle: float, width: float) -> _Strips:
 
 def _strip_count(inner, angle: float, width: float) -> int:
     """Swath count at ``angle`` (centrelines cut by the inner area: a fast estimate)."""
-    rot = affinity.rotate(inner, -angle, origin=(0.0, 0.0), use_radians=True)
+    rot = affinity.rotate(inner.simplify(0.25), -angle, origin=(0.0, 0.0), use_radians=True)
     xmin, ymin, xmax, ymax = rot.bounds
     n = max(1, math.ceil((ymax - ymin) / width - 1e-9))
     y0 = ymin + ((ymax - ymin) - n * width) / 2.0
@@ -306,6 +306,18 @@ class _Transits:
         if not len(pts):
             return True
         return bool(np.all(shapely.contains_xy(geom if geom is not None else self.area, pts[:, 0], pts[:, 1])))
+
+    def lead_room(self, point: tuple[float, float], angle: float) -> float:
+        """Pivot lead-out beyond a swath end: the vehicle's offset, less where the boundary is nearer
+        (keeping a turn radius and 0.5 m; never below the turn radius)."""
+        v = self.vehicle
+        far = v.pivot_offset_m + v.min_turn_radius_m + 0.5
+        ray = LineString([point, (point[0] + far * math.cos(angle), point[1] + far * math.sin(angle))])
+        hit = ray.intersection(self.area.boundary)
+        if hit.is_empty:
+            return v.pivot_offset_m
+        room = Point(point).distance(hit) - v.min_turn_radius_m - 0.5
+        return max(v.min_turn_radius_m, min(v.pivot_offset_m, room))
 
     def _graph(self) -> None:
         simple = self.drivable.simplify(1.0)
@@ -404,11 +416,21 @@ class _Transits:
 
 
 def _sample(segments: list[PathSegment], step: float) -> np.ndarray:
-    pts = []
+    """Points every ``step`` (or closer) along the segments, ends included (vectorised)."""
+    chunks = []
     for s in segments:
         n = max(1, math.ceil(s.length_m / step))
-        pts += [s.point_at(s.length_m * i / n) for i in range(n + 1)]
-    return np.array(pts) if pts else np.zeros((0, 2))
+        t = np.linspace(0.0, s.length_m, n + 1)
+        if isinstance(s, Segment):
+            (x0, y0), (x1, y1) = s.start, s.end
+            f = t / s.length_m
+            chunks.append(np.column_stack([x0 + f * (x1 - x0), y0 + f * (y1 - y0)]))
+        else:
+            sign = 1.0 if s.sweep_rad > 0 else -1.0
+            phi = s.start_angle_rad + sign * t / s.radius_m
+            chunks.append(np.column_stack([s.centre_east_m + s.radius_m * np.cos(phi),
+                                           s.centre_north_m + s.radius_m * np.sin(phi)]))
+    return np.concatenate(chunks) if chunks else np.zeros((0, 2))
 
 
 # -- the route ----------------------------------------------------------------------------------
@@ -477,9 +499,9 @@ def _turn_len(end, ang, start, vehicle: VehicleSpec) -> float:
     dx, dy = start[0] - end[0], start[1] - end[1]
     lateral = ux * dy - uy * dx
     along = dx * ux + dy * uy
-    from rowpilot.services.planner.turns import turn_length
-
     kind = _turn_kind(vehicle, lateral)
+    if vehicle.tracked:  # the pivot link runs straight between the two lead-out points
+        return 2.0 * vehicle.pivot_offset_m + math.hypot(lateral, along)
     return abs(along) + turn_length(lateral, vehicle.min_turn_radius_m, kind, vehicle.pivot_offset_m)
 
 
@@ -494,25 +516,81 @@ def _patterns(n: int, params: PlannerParams, vehicle: VehicleSpec) -> list[tuple
     return skips if params.pattern == "skip" else [serp, *skips]
 
 
-def _drive_cell(route: _Route, lines, cell_id: int, strips_idx: list[int], params: PlannerParams,
-                vehicle: VehicleSpec, transits: _Transits, dry: bool = False) -> float:
-    """Append the cell's best pattern (entry from the nearest end); returns its non-working length."""
-    pose = route.pose
-    best = None
+def _cell_options(lines, params: PlannerParams, vehicle: VehicleSpec) -> list[tuple]:
+    """Ways to drive a cell: (entry point, exit point, turn length, pattern name, order, first forward)."""
+    out = []
     for name, order in _patterns(len(lines), params, vehicle):
         for rev in (False, True):
             o = order[::-1] if rev else order
             for fwd in (True, False):
                 a, b = lines[o[0]]
                 entry = a if fwd else b
-                approach = 0.0 if pose is None else math.dist(pose[:2], entry)
-                cost = _order_cost(lines, o, fwd, vehicle) + approach
-                if best is None or cost < best[0]:
-                    best = (cost, name, o, fwd)
-    assert best is not None
-    if dry:
-        return best[0]
-    _, name, order, forward = best
+                last_fwd = fwd if len(o) % 2 == 1 else not fwd
+                la, lb = lines[o[-1]]
+                exit_ = lb if last_fwd else la
+                out.append((entry, exit_, _order_cost(lines, o, fwd, vehicle), name, o, fwd))
+    return out
+
+
+def _viterbi(seq: list[int], opts: dict[int, list[tuple]], start) -> tuple[float, list[int]]:
+    """Best option per cell for a fixed cell order: (estimated non-working length, option indices)."""
+    cost = np.array([(0.0 if start is None else math.dist(start, o[0])) + o[2] for o in opts[seq[0]]])
+    back: list[np.ndarray] = []
+    for prev_c, c in zip(seq, seq[1:]):
+        exits = np.array([o[1] for o in opts[prev_c]])
+        entries = np.array([o[0] for o in opts[c]])
+        internal = np.array([o[2] for o in opts[c]])
+        d = np.hypot(exits[:, None, 0] - entries[None, :, 0], exits[:, None, 1] - entries[None, :, 1])
+        total = cost[:, None] + d
+        arg = np.argmin(total, axis=0)
+        back.append(arg)
+        cost = total[arg, np.arange(len(entries))] + internal
+    k = int(np.argmin(cost))
+    picks = [k]
+    for arg in reversed(back):
+        k = int(arg[k])
+        picks.append(k)
+    return float(np.min(cost)), picks[::-1]
+
+
+def _order_cells(opts: dict[int, list[tuple]], start) -> list[tuple[int, int]]:
+    """(cell, option) in driving order: every order for up to 6 cells, else nearest-first and 2-opt."""
+    import itertools
+
+    cells = list(opts)
+    if len(cells) <= 6:
+        best = None
+        for perm in itertools.permutations(cells):
+            cost, picks = _viterbi(list(perm), opts, start)
+            if best is None or cost < best[0]:
+                best = (cost, list(perm), picks)
+        assert best is not None
+        return list(zip(best[1], best[2]))
+    # Nearest-first, then 2-opt on the order (each order scored with its best options).
+    seq, here, left = [], start, set(cells)
+    while left:
+        c = min(left, key=lambda c: min(math.dist(here, o[0]) for o in opts[c]) if here is not None else 0.0)
+        seq.append(c)
+        left.discard(c)
+        here = min(opts[c], key=lambda o: math.dist(here, o[0]) + o[2] if here is not None else o[2])[1]
+    cost, picks = _viterbi(seq, opts, start)
+    for _ in range(3 if len(seq) <= 10 else 1):
+        improved = False
+        for i in range(len(seq) - 1):
+            for j in range(i + 2, len(seq) + 1):
+                cand = seq[:i] + seq[i:j][::-1] + seq[j:]
+                c2, p2 = _viterbi(cand, opts, start)
+                if c2 < cost - 1e-6:
+                    seq, cost, picks, improved = cand, c2, p2, True
+        if not improved:
+            break
+    return list(zip(seq, picks))
+
+
+def _drive_cell(route: _Route, lines, cell_id: int, strips_idx: list[int], option: tuple,
+                vehicle: VehicleSpec, transits: _Transits) -> None:
+    """Append the cell driven as ``option`` (from :func:`_cell_options`)."""
+    _, _, _, name, order, forward = option
     route.patterns.append(name)
     for n_i, i in enumerate(order):
         a, b = lines[i]
@@ -526,7 +604,11 @@ def _drive_cell(route: _Route, lines, cell_id: int, strips_idx: list[int], param
             else:
                 lateral = math.cos(pose[2]) * (s[1] - pose[1]) - math.sin(pose[2]) * (s[0] - pose[0])
                 kind = _turn_kind(vehicle, lateral)
-                segs = swath_turn(pose[:2], pose[2], s, kind, vehicle.min_turn_radius_m, vehicle.pivot_offset_m)
+                offsets = None
+                if vehicle.tracked:
+                    offsets = (transits.lead_room(pose[:2], pose[2]), transits.lead_room(s, ang + math.pi))
+                segs = swath_turn(pose[:2], pose[2], s, kind, vehicle.min_turn_radius_m, vehicle.pivot_offset_m,
+                                  pivot_offsets=offsets)
                 if not transits.inside(segs):
                     # Round an obstacle's side, or an edge too close: a transit (Dubins or visibility).
                     segs = transits.path(pose, (*s, ang))
@@ -544,7 +626,6 @@ def _drive_cell(route: _Route, lines, cell_id: int, strips_idx: list[int], param
         route.swaths.append(Swath(s, e, strips_idx[i], cell_id))
         route.working_m += math.dist(s, e)
         forward = not forward
-    return best[0]
 
 
 def _headland_rings(area, vehicle: VehicleSpec, passes: int) -> list[list[LineString]]:
@@ -656,18 +737,25 @@ def _route(fld: Field, vehicle: VehicleSpec, params: PlannerParams, inner, strip
         lines = _cell_swaths(strips, cell, vehicle.working_width_m)
         if lines:
             todo[c] = (lines, [j for j, _ in cell])
-    while todo:
-        pose = route.pose
-        if pose is None:
-            c = next(iter(todo))
-        else:
-            def entry_dist(item):
-                lines = item[1][0]
-                ends = [lines[0][0], lines[0][1], lines[-1][0], lines[-1][1]]
-                return min(math.dist(pose[:2], e) for e in ends)
-            c = min(todo.items(), key=entry_dist)[0]
-        lines, idx = todo.pop(c)
-        _drive_cell(route, lines, c, idx, params, vehicle, transits)
+    opts = {c: _cell_options(lines, params, vehicle) for c, (lines, _) in todo.items()}
+    start = None if route.pose is None else route.pose[:2]
+    if params.baseline:
+        order = []  # the plain planner: nearest cell next, entered at its nearest end
+        left = set(todo)
+        here = start
+        while left:
+            def near(c):
+                return 0.0 if here is None else min(math.dist(here, o[0]) for o in opts[c])
+            c = min(sorted(left), key=near)
+            k = min(range(len(opts[c])), key=lambda k: (0.0 if here is None else math.dist(here, opts[c][k][0])))
+            order.append((c, k))
+            here = opts[c][k][1]
+            left.discard(c)
+    else:
+        order = _order_cells(opts, start) if opts else []
+    for c, k in order:
+        lines, idx = todo[c]
+        _drive_cell(route, lines, c, idx, opts[c][k], vehicle, transits)
     if params.headland_order == "last":
         for ring in reversed(ring_list):
             _drive_ring(route, ring, transits)

@@ -201,8 +201,15 @@ def dubins(start: tuple[float, float, float], goal: tuple[float, float, float], 
 
 
 def swath_turn(end: tuple[float, float], end_angle: float, start: tuple[float, float], kind: TurnKind,
-               radius: float, pivot_offset_m: float = 2.0, smooth_m: float = 0.0) -> list[PathSegment]:
-    """Segments from the end of a swath (pose) to the start of the next, driven the other way."""
+               radius: float, pivot_offset_m: float = 2.0, smooth_m: float = 0.0,
+               pivot_offsets: tuple[float, float] | None = None) -> list[PathSegment]:
+    """Segments from the end of a swath (pose) to the start of the next, driven the other way.
+
+    Pivot turns link the two lead-out points directly (along the headland, as the
+    orchard paper's link runs along its headland), so ends that are not level need
+    no extension; ``pivot_offsets`` (lead-out, lead-in) override ``pivot_offset_m``
+    where the headland is shallower.
+    """
     ux, uy = math.cos(end_angle), math.sin(end_angle)
     dx, dy = start[0] - end[0], start[1] - end[1]
     along = dx * ux + dy * uy
@@ -210,6 +217,12 @@ def swath_turn(end: tuple[float, float], end_angle: float, start: tuple[float, f
     side = 1.0 if lateral > 0.0 else -1.0
     w = abs(lateral)
     b = Builder.at(end[0], end[1], end_angle)
+    if kind is TurnKind.PIVOT:
+        out_m, in_m = pivot_offsets if pivot_offsets is not None else (pivot_offset_m, pivot_offset_m)
+        b.line(out_m, SegmentKind.HEADLAND)
+        b.line_to(start[0] + ux * in_m, start[1] + uy * in_m, SegmentKind.HEADLAND)
+        b.line_to(*start, SegmentKind.HEADLAND)
+        return b.segments
     b.line(max(along, 0.0), SegmentKind.HEADLAND)  # level with the farther end
     lead_in = max(-along, 0.0)
     t2 = (start[0] + ux * lead_in, start[1] + uy * lead_in)  # where the turn must arrive
