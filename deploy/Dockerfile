@@ -1,27 +1,31 @@
 # One image for every rowpilot container (deploy/docker-compose.yml picks the
 # sub-command). Build from the repository root:
 #   docker build -f deploy/Dockerfile -t rowpilot:latest .
+# Offline (no registry, no package index from inside a build; deploy/INSTALL.md,
+# "Containers"):
+#   sudo deploy/build-base-image.sh          # rowpilot-base:bookworm from Debian packages
+#   deploy/make-wheelhouse.sh                # the wheels, into deploy/wheelhouse/
+#   docker build -f deploy/Dockerfile --build-arg BASE=rowpilot-base:bookworm -t rowpilot:latest .
 #
-# Layout inside the image, the same as on a vehicle IPC (deploy/INSTALL.md):
-#   /opt/rowpilot              the source tree (vehicle configs in deploy/vehicles/)
-#   /etc/rowpilot/zenoh/       router-ipc.json5, service-client.json5, users.txt
+# Layout inside the image, the same as on a vehicle IPC (deploy/INSTALL.md;
+# docs/containers.md):
+#   /opt/rowpilot/venv         rowpilot's wheel and its dependencies (on PATH)
+#   /opt/rowpilot/deploy       vehicles/ (configs) and zenoh/ (clients/<service>.json5)
+#   /etc/rowpilot/zenoh/       router-ipc.json5, laptop-client.json5, users.txt
 #   /run/rowpilot/devices      the simulator's device symlinks (a shared volume)
 #   /var/lib/rowpilot          state: the supervisor's event log (a volume)
-FROM python:3.11-slim-bookworm
+#   /var/lib/rowpilot/keys     the vehicle's grant key, 0700 (a volume)
 
-ENV PYTHONUNBUFFERED=1 \
-    PYTHONDONTWRITEBYTECODE=1 \
-    PIP_NO_CACHE_DIR=1 \
-    PIP_DISABLE_PIP_VERSION_CHECK=1
+# Any Debian-like image with python3 (3.11) and its venv module.
+ARG BASE=python:3.11-slim-bookworm
 
-# A fixed uid, so that files on shared volumes (device symlinks, event log) have
-# one owner whichever container wrote them.
-RUN groupadd --system --gid 10001 rowpilot \
- && useradd --system --uid 10001 --gid rowpilot --groups dialout \
-        --home-dir /var/lib/rowpilot --shell /usr/sbin/nologin rowpilot
-
-WORKDIR /opt/rowpilot
-
+# -- build: rowpilot's wheel and its dependencies into a venv ----------------------------
+FROM ${BASE} AS build
+ENV PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PIP_ROOT_USER_ACTION=ignore
+COPY deploy/wheelhouse /wheelhouse
+WORKDIR /src
 # The folders mapped into the rowpilot package (pyproject.toml [tool.setuptools]).
 COPY pyproject.toml README.md ./
 COPY rowpilot ./rowpilot
@@ -29,15 +33,42 @@ COPY protocol ./protocol
 COPY services ./services
 COPY bridge ./bridge
 COPY sim ./sim
-RUN pip install ".[sim]"
+# pip builds rowpilot's wheel from the source and installs it (never editable),
+# from the wheelhouse alone when it has wheels. pip itself is then removed: the
+# image installs nothing at run time.
+RUN set -eu; \
+    if ls /wheelhouse/*.whl >/dev/null 2>&1; then set -- --no-index --find-links /wheelhouse; fi; \
+    python3 -m venv /opt/rowpilot/venv; \
+    /opt/rowpilot/venv/bin/pip install --quiet "$@" ".[sim]"; \
+    /opt/rowpilot/venv/bin/python -c "import rowpilot.cli, zenoh, numpy"; \
+    /opt/rowpilot/venv/bin/pip uninstall --quiet --yes pip setuptools wheel; \
+    find /opt/rowpilot/venv -name '*.pyi' -delete
 
-COPY deploy ./deploy
+# -- the image -------------------------------------------------------------------------
+FROM ${BASE}
+ENV PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PATH=/opt/rowpilot/venv/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
+
+# A fixed uid, so that files on shared volumes (device symlinks, event log, grant
+# key, the shared devpts) have one owner whichever container wrote them.
+RUN groupadd --system --gid 10001 rowpilot \
+ && useradd --system --uid 10001 --gid rowpilot --groups dialout \
+        --home-dir /var/lib/rowpilot --no-create-home --shell /usr/sbin/nologin rowpilot
+
+COPY --from=build /opt/rowpilot/venv /opt/rowpilot/venv
+WORKDIR /opt/rowpilot
+COPY deploy/vehicles ./deploy/vehicles
+COPY deploy/zenoh ./deploy/zenoh
 # The example credentials in users.txt / clients/*.json5 must be replaced for
 # anything but the simulator (deploy/INSTALL.md, Users and passwords).
-RUN install -d -m 0755 /etc/rowpilot/zenoh \
+# Mount points: a named volume starts as a copy of the image's folder, owner and
+# mode included, so these give the volumes their owner (rowpilot) and modes.
+RUN install -d -m 0755 /etc/rowpilot/zenoh /etc/rowpilot/zenoh/certs /etc/rowpilot/missions \
  && install -m 0644 deploy/zenoh/router-ipc.json5 deploy/zenoh/laptop-client.json5 /etc/rowpilot/zenoh/ \
  && install -m 0640 -g rowpilot deploy/zenoh/users.txt /etc/rowpilot/zenoh/ \
- && install -d -o rowpilot -g rowpilot /run/rowpilot/devices /var/lib/rowpilot /var/lib/rowpilot/keys
+ && install -d -m 0755 -o rowpilot -g rowpilot /run/rowpilot /run/rowpilot/devices /var/lib/rowpilot \
+ && install -d -m 0700 -o rowpilot -g rowpilot /var/lib/rowpilot/keys
 
 USER rowpilot
 

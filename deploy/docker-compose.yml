@@ -64,6 +64,9 @@ services:
     build:
       context: ..
       dockerfile: deploy/Dockerfile
+      args:
+        # The offline base of deploy/build-base-image.sh: ROWPILOT_BASE=rowpilot-base:bookworm
+        BASE: ${ROWPILOT_BASE:-python:3.11-slim-bookworm}
     command: >-
       rowpilot router
       --config /opt/rowpilot/deploy/vehicles/${ROWPILOT_VEHICLE:-orchard-sprayer}.toml

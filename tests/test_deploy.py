@@ -193,7 +193,7 @@ def test_image_provides_every_path_compose_uses(compose, compose_tractor):
                 elif arg.startswith("/etc/rowpilot/zenoh/"):
                     name = arg.removeprefix("/etc/rowpilot/zenoh/")
                     assert f"deploy/zenoh/{name}" in dockerfile, f"the Dockerfile does not install {name}"
-    for copied in re.findall(r"^COPY (\S+) ", dockerfile, flags=re.M):
+    for copied in re.findall(r"^COPY (?!--from=)(\S+) ", dockerfile, flags=re.M):
         assert (REPO / copied).exists(), copied
 
 
