@@ -108,7 +108,7 @@ class GnssFix(Message, frozen=True, kw_only=True):
     lon_deg: Longitude
     alt_m: float | None = None  # above MSL; None when the receiver gives none (never 0 for "unknown")
     quality: GgaQuality
-    sats: NonNegativeInt
+    sats: NonNegativeInt | None = None  # None: the receiver did not say
     hdop: NonNegative | None = None
     east_m: float | None = None
     north_m: float | None = None
@@ -122,6 +122,73 @@ class GnssFix(Message, frozen=True, kw_only=True):
     sigma_north_m: NonNegative | None = None
     sigma_up_m: NonNegative | None = None
     antenna: str = "primary"
+    # GSA / GSV (also on gnss/sky), GST's error ellipse, GBS's integrity, GNS's modes.
+    pdop: NonNegative | None = None
+    vdop: NonNegative | None = None
+    sats_in_view: NonNegativeInt | None = None
+    sigma_major_m: NonNegative | None = None
+    sigma_minor_m: NonNegative | None = None
+    sigma_orientation_deg: Heading | None = None
+    integrity_north_m: float | None = None  # GBS expected errors, as sent (some receivers sign them)
+    integrity_east_m: float | None = None
+    integrity_up_m: float | None = None
+    modes: str | None = None  # GNS: one mode letter per constellation ("RR", "FN"...)
+
+
+class SkySatellite(msgspec.Struct, frozen=True, kw_only=True):
+    """One satellite in view (GSV), ``used`` when a GSA lists it."""
+
+    system: str  # the GSV talker: GP, GL, GA, GB, GQ, GI
+    svid: NonNegativeInt
+    elevation_deg: Annotated[int, msgspec.Meta(ge=-90, le=90)] | None = None
+    azimuth_deg: Annotated[int, msgspec.Meta(ge=0, lt=360)] | None = None
+    snr_dbhz: Annotated[int, msgspec.Meta(ge=0, le=99)] | None = None
+    used: bool = False
+
+
+class GnssSky(Message, frozen=True, kw_only=True):
+    """gnss/sky: satellites and DOPs of one receiver epoch (GSA, GSV), once per
+    epoch that carries them."""
+
+    utc_tod_s: Annotated[float, msgspec.Meta(ge=0.0, lt=86401.0)] | None = None
+    sats_in_view: NonNegativeInt | None = None
+    sats_used: NonNegativeInt | None = None
+    fix_type: Annotated[int, msgspec.Meta(ge=1, le=3)] | None = None  # GSA: 1 none, 2 2D, 3 3D
+    pdop: NonNegative | None = None
+    hdop: NonNegative | None = None
+    vdop: NonNegative | None = None
+    satellites: tuple[SkySatellite, ...] = ()
+
+
+class RtcmFrames(Message, frozen=True, kw_only=True):
+    """gnss/rtcm: whole RTCM 3 frames (preamble to CRC-24Q, each checked), for
+    ``rowpilot gnss`` to write to the receiver; bytes are base64 in the JSON.
+    ``seq`` counts the publisher's messages, so a reader sees a gap."""
+
+    source: str = ""
+    seq: NonNegativeInt = 0
+    frames: tuple[bytes, ...] = ()
+
+
+class GnssCorrections(Message, frozen=True, kw_only=True):
+    """gnss/corrections: the state of the corrections link, once a second and
+    on every change. ``age_s``: time since the last RTCM frame at ``stamp``
+    (None: none yet); ``message_types``: frames counted by RTCM message number."""
+
+    source: str  # "ntrip", "serial", "file", "base"
+    state: str  # "connecting", "streaming", "stalled", "backoff", "refused", "stopped"
+    connected: bool = False
+    caster: str = ""
+    mountpoint: str = ""
+    age_s: NonNegative | None = None
+    bytes_per_s: NonNegative = 0.0
+    frames: NonNegativeInt = 0
+    bad_frames: NonNegativeInt = 0
+    message_types: dict[str, int] = {}
+    gga_sent: NonNegativeInt = 0
+    reconnects: NonNegativeInt = 0
+    retry_in_s: NonNegative | None = None
+    error: str = ""
     # GSA / GSV (also on gnss/sky), GST's error ellipse, GBS's integrity, GNS's modes.
     pdop: NonNegative | None = None
     vdop: NonNegative | None = None

@@ -114,7 +114,7 @@ class GnssCore:
             lon_deg=epoch.lon_deg,
             alt_m=epoch.alt_m,
             quality=epoch.quality,
-            sats=epoch.sats if epoch.sats is not None else 0,
+            sats=epoch.sats,
             hdop=epoch.hdop,
             east_m=east,
             north_m=north,

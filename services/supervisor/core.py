@@ -41,6 +41,7 @@ from rowpilot.protocol.messages import (
     CompassAttitude,
     EngageReply,
     GgaFixQuality,
+    GnssCorrections,
     GnssFix,
     GnssHeading,
     Mode,
@@ -76,6 +77,10 @@ class AlarmCode(str, enum.Enum):
     XTE_BEYOND_SAFE_DISTANCE = "XTE_BEYOND_SAFE_DISTANCE"
     SPEED_OUT_OF_RANGE = "SPEED_OUT_OF_RANGE"
     EVENT_LOG_FAILED = "EVENT_LOG_FAILED"
+    GNSS_TOO_FEW_SATELLITES = "GNSS_TOO_FEW_SATELLITES"
+    GNSS_HDOP_TOO_HIGH = "GNSS_HDOP_TOO_HIGH"
+    CORRECTIONS_STALE = "CORRECTIONS_STALE"  # engage: corrections older than engage_max_correction_age_s
+    CORRECTIONS_LOST = "CORRECTIONS_LOST"  # warning alarm past correction_alarm_age_s (RTK fixed still gates auto)
 
 
 SERVICE_LOST_PREFIX: Final = "SERVICE_LOST:"
@@ -148,6 +153,10 @@ class SupervisorParams:
     low_speed_grace_s: float
     grant_ttl_s: float
     ecu_settle_s: float
+    engage_min_sats: int = 5
+    engage_max_hdop: float = 2.5
+    engage_max_correction_age_s: float = 5.0
+    correction_alarm_age_s: float = 10.0
 
     def __post_init__(self) -> None:
         periods = ("gnss_period_s", "heading_period_s", "attitude_period_s", "nav_period_s",
@@ -181,6 +190,10 @@ class SupervisorParams:
             low_speed_grace_s=sup.low_speed_grace_s,
             grant_ttl_s=sup.grant_ttl_s,
             ecu_settle_s=sup.ecu_settle_s,
+            engage_min_sats=sup.engage_min_sats,
+            engage_max_hdop=sup.engage_max_hdop,
+            engage_max_correction_age_s=sup.engage_max_correction_age_s,
+            correction_alarm_age_s=sup.correction_alarm_age_s,
         )
 
     @property
@@ -208,6 +221,7 @@ class Observations:
         "fix_at", "fix_quality", "fix_speed_mps", "float_since", "speed_bad_since",
         "heading_at", "attitude_at", "nav_at", "nav", "steer_request_at",
         "status_at", "status_progress_at", "status", "alive", "event_log_error",
+        "fix_sats", "fix_hdop", "fix_diff_age_s", "corrections_at", "corrections_age_s", "corrections_source",
     )
 
     def __init__(self) -> None:
@@ -226,6 +240,12 @@ class Observations:
         self.status: SteerStatus | None = None
         self.alive: dict[str, bool] = {}
         self.event_log_error: str | None = None  # why the event log cannot be written, None if it can
+        self.fix_sats: int | None = None
+        self.fix_hdop: float | None = None
+        self.fix_diff_age_s: float | None = None  # the receiver's own correction age (GGA), at fix_at
+        self.corrections_at: float | None = None  # receipt of the last gnss/corrections
+        self.corrections_age_s: float | None = None  # its age of the last RTCM frame (None: none yet)
+        self.corrections_source: str = ""
 
 
 # -- the rules: one small function each ------------------------------------------------
@@ -365,6 +385,62 @@ def check_gnss_rtk_fixed(o: Observations) -> Failure | None:
         return None
     return Failure(AlarmCode.GNSS_NOT_RTK_FIXED.value,
                    f"GGA fix quality {_quality_name(o.fix_quality)}, RTK fixed needed")
+
+
+def check_gnss_geometry(p: SupervisorParams, o: Observations) -> list[Failure]:
+    """Engage: enough satellites and a good geometry (``engage_min_sats``,
+    ``engage_max_hdop``). A receiver that does not report one is not judged on
+    it (RTK fixed, checked apart, still gates)."""
+    found = []
+    if o.fix_sats is not None and o.fix_sats < p.engage_min_sats:
+        found.append(Failure(AlarmCode.GNSS_TOO_FEW_SATELLITES.value,
+                             f"{o.fix_sats} satellites in the fix, at least {p.engage_min_sats} needed"))
+    if o.fix_hdop is not None and o.fix_hdop > p.engage_max_hdop:
+        found.append(Failure(AlarmCode.GNSS_HDOP_TOO_HIGH.value,
+                             f"HDOP {o.fix_hdop:.2f} above {p.engage_max_hdop:.2f}"))
+    return found
+
+
+def correction_age_s(o: Observations, now: float) -> float | None:
+    """How old the corrections are at ``now``: the receiver's own age (GGA
+    field 13) grown since the fix, else gnss/corrections' age grown since its
+    receipt; ``inf`` when a corrections source reports none received yet,
+    None when nothing tells (no age in the GGA and no corrections service)."""
+    if o.fix_diff_age_s is not None and o.fix_at is not None:
+        return o.fix_diff_age_s + max(0.0, now - o.fix_at)
+    if o.corrections_at is None:
+        return None
+    if o.corrections_age_s is None:
+        return math.inf
+    return o.corrections_age_s + max(0.0, now - o.corrections_at)
+
+
+def _age_words(age: float) -> str:
+    return "no corrections received" if math.isinf(age) else f"corrections {age:.1f} s old"
+
+
+def check_corrections_fresh(p: SupervisorParams, o: Observations, now: float) -> Failure | None:
+    """Engage: corrections younger than ``engage_max_correction_age_s``."""
+    age = correction_age_s(o, now)
+    if age is None or age <= p.engage_max_correction_age_s:
+        return None
+    return Failure(AlarmCode.CORRECTIONS_STALE.value,
+                   f"{_age_words(age)} (engage needs under {p.engage_max_correction_age_s:.1f} s)")
+
+
+def check_corrections_alarm(p: SupervisorParams, o: Observations, now: float) -> Failure | None:
+    """Warning in any mode: corrections older than ``correction_alarm_age_s``.
+    It does not trip by itself: the receiver falls from RTK fixed, which does."""
+    age = correction_age_s(o, now)
+    if age is None or age <= p.correction_alarm_age_s:
+        return None
+    return Failure(AlarmCode.CORRECTIONS_LOST.value,
+                   f"{_age_words(age)} (alarm past {p.correction_alarm_age_s:.1f} s)")
+
+
+def warning_failures(p: SupervisorParams, o: Observations, now: float) -> list[Failure]:
+    """Conditions that raise a warning alarm, in manual and in auto, without a trip."""
+    return [f for f in (check_corrections_alarm(p, o, now),) if f is not None]
 
 
 def _quality_name(quality: int | None) -> str:
@@ -523,6 +599,8 @@ def engage_failures(p: SupervisorParams, o: Observations, now: float) -> list[Fa
     if gnss_is_fresh(p, o, now):
         found.append(check_gnss_rtk_fixed(o))
         found.append(check_speed_in_range(p, o))
+        found.extend(check_gnss_geometry(p, o))
+        found.append(check_corrections_fresh(p, o, now))
     found.append(check_heading_fresh(p, o, now))
     found.append(check_steer_request_fresh(p, o, now))
     found.append(check_nav_fresh(p, o, now))
@@ -656,6 +734,9 @@ class Supervisor:
         o.fix_at = now
         o.fix_quality = fix.quality
         o.fix_speed_mps = fix.speed_mps
+        o.fix_sats = fix.sats
+        o.fix_hdop = fix.hdop
+        o.fix_diff_age_s = fix.diff_age_s
         if fix.quality == GgaFixQuality.RTK_FLOAT:
             if o.float_since is None:
                 o.float_since = now
@@ -709,6 +790,15 @@ class Supervisor:
 
     def on_liveliness(self, service: str, alive: bool, now: float) -> Outputs:
         self._obs.alive[service] = alive
+        self._evaluate(now)
+        return self._finish()
+
+    def on_corrections(self, corrections: GnssCorrections, now: float) -> Outputs:
+        """gnss/corrections: the age of the last RTCM frame, as its publisher saw it."""
+        o = self._obs
+        o.corrections_at = now
+        o.corrections_age_s = corrections.age_s
+        o.corrections_source = corrections.source
         self._evaluate(now)
         return self._finish()
 
@@ -768,9 +858,12 @@ class Supervisor:
             now = self._checked_at
         self._checked_at = now
         failures = trip_failures(self.params, self._obs, self._mode, self._mode_since, now)
-        if not failures and not self._alarms:
+        warnings = warning_failures(self.params, self._obs, now)
+        if not failures and not warnings and not self._alarms:
             return now  # the common path: nothing wrong, nothing to clear
-        holding = {f.code for f in failures}
+        for w in warnings:
+            self._raise(w, now, latch=False, severity=Severity.WARNING)
+        holding = {f.code for f in failures} | {w.code for w in warnings}
         if failures and self._mode is Mode.AUTO:
             self._set_mode(Mode.MANUAL, now, "trip: " + "; ".join(f.text() for f in failures),
                            [f.code for f in failures])
@@ -786,10 +879,11 @@ class Supervisor:
                 self._alarm_changed(alarm, now)
         return now
 
-    def _raise(self, failure: Failure, now: float, latch: bool) -> None:
+    def _raise(self, failure: Failure, now: float, latch: bool, severity: Severity = Severity.CRITICAL) -> None:
         alarm = self._alarms.get(failure.code)
         if alarm is None:
-            alarm = self._alarms[failure.code] = _Alarm(failure.code, Severity.CRITICAL, failure.message)
+            alarm = self._alarms[failure.code] = _Alarm(failure.code, severity, failure.message)
+            alarm.latched = latch
             self._alarm_changed(alarm, now)
             return
         changed = not alarm.active or (latch and not alarm.latched)

@@ -214,6 +214,7 @@ async def _inputs(ctx: ServiceContext, shell: _Shell) -> None:
         (Signal.GNSS_FIX, m.GnssFix, core.on_fix),
         (Signal.GNSS_HEADING, m.GnssHeading, core.on_heading),
         (Signal.COMPASS_ATTITUDE, m.CompassAttitude, core.on_attitude),
+        (Signal.GNSS_CORRECTIONS, m.GnssCorrections, core.on_corrections),
         (Signal.NAV_STATE, m.NavState, core.on_nav_state),
         (Signal.STEER_STATUS, m.SteerStatus, core.on_steer_status),
     ]
