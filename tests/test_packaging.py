@@ -41,6 +41,7 @@ GROUPS: dict[str, tuple[str, ...]] = {
     "rowpilot.services.steering.calibrate": ("tools",),
     "rowpilot.services.planner": ("plan",),
     "rowpilot.bench": ("sim", "tools"),
+    "rowpilot.bench.plan": ("sim", "tools", "plan"),
     "rowpilot.demo": ("sim", "tools"),
 }
 # The rowpilot commands that run on the vehicle computer (rowpilot up launches them).

@@ -262,3 +262,33 @@ def test_curved_pieces_are_sampled_inside():
     segs = swath_turn((0.0, 0.0), math.pi / 2, (12.0, 0.0), TurnKind.U_TURN, 4.5)
     pts = _sample(segs, 0.25)
     assert np.max(pts[:, 1]) == pytest.approx(4.5, abs=0.01)
+
+
+# -- the benchmark and the shipped fields ----------------------------------------------------------
+
+
+def test_shipped_fields_plan():
+    from importlib import resources
+
+    folder = resources.files("rowpilot.services.planner") / "fields"
+    for name in ("nl-field-188.geojson", "demo-field.geojson"):
+        f = load_boundary(str(folder / name))
+        for vehicle in (WHEELED, TRACKED):
+            if name == "demo-field.geojson" and vehicle is WHEELED:
+                continue  # the demo field is sized for the tracked sprayer
+            _check_plan(plan_coverage(f, vehicle))
+    assert "BSD 3-Clause" in (folder / "README.md").read_text()
+
+
+async def test_bench_plan_subset():
+    import argparse
+
+    from rowpilot.bench import plan as bench
+
+    doc = await bench.run(argparse.Namespace(shape=["pond", "real-nl-field-188"], vehicle_kind=None, no_100ha=True))
+    assert {(r["shape"], r["vehicle"]) for r in doc["runs"]} == {
+        ("pond", "wheeled"), ("pond", "tracked"), ("real-nl-field-188", "wheeled"), ("real-nl-field-188", "tracked")}
+    assert doc["min_covered_fraction"] >= 0.99 and doc["route_points_outside"] == 0
+    for r in doc["runs"]:
+        assert r["non_working_length_m"] <= r["baseline"]["non_working_length_m"]
+        assert r["headland_passes"] >= 1

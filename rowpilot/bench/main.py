@@ -22,6 +22,7 @@ BENCHES = {
     "safety": ("rowpilot.bench.safety", "trip-to-manual latencies"),
     "sim": ("rowpilot.bench.sim", "lockstep simulator speed"),
     "footprint": ("rowpilot.bench.footprint", "import time and RSS of each service"),
+    "plan": ("rowpilot.bench.plan", "coverage planner on the benchmark shapes against the baseline, 100 ha timing"),
     "attack": ("rowpilot.bench.attack", "forged, replayed and malformed inputs against a simulated vehicle"),
 }
 

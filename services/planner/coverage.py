@@ -781,18 +781,23 @@ def plan_coverage(fld: Field, vehicle: VehicleSpec, params: PlannerParams | None
         transits = _Transits(fld.area, vehicle, width)
         rings = _headland_rings(fld.area, vehicle, n)
         best = None
+        check = fld.area.buffer(0.01)
+        shapely.prepare(check)
         for angle in _angles(inner, params, vehicle):
             strips = _strips(inner, angle, w)
             route, ncells = _route(fld, vehicle, params, inner, strips, rings, transits)
-            key = route.non_working_m if params.objective == "non-working" else (len(route.swaths), route.non_working_m)
+            if not route.segments:
+                continue
+            pts = _sample(route.segments, 0.5)
+            outside = int(np.sum(~shapely.contains_xy(check, pts[:, 0], pts[:, 1])))
+            # A plan that stays in the field beats any that does not; then the objective.
+            key = (outside > 0, route.non_working_m if params.objective == "non-working"
+                   else (len(route.swaths), route.non_working_m))
             if best is None or key < best[0]:
-                best = (key, angle, strips, route, ncells)
-        assert best is not None
-        _, angle, strips, route, ncells = best
-        if not route.segments:
+                best = (key, angle, strips, route, ncells, outside)
+        if best is None:
             raise CoverageError(f"{fld.name}: no swath fits inside the headlands")
-        pts = _sample(route.segments, 0.5)
-        outside = int(np.sum(~shapely.contains_xy(fld.area.buffer(0.01), pts[:, 0], pts[:, 1])))
+        _, angle, strips, route, ncells, outside = best
         if outside == 0 or attempt == 2:
             break
         last_err = f"{outside} route points outside the field with {n} passes"
