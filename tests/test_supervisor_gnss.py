@@ -7,11 +7,60 @@ from __future__ import annotations
 import msgspec
 import pytest
 
-from rowpilot.protocol.messages import GnssCorrections, Mode, Severity
-from rowpilot.services.runtime.config import vehicle_config_from_dict
+from rowpilot.protocol.messages import (
+    CompassAttitude,
+    GnssCorrections,
+    GnssFix,
+    GnssHeading,
+    Mode,
+    NavState,
+    Severity,
+    SteerStatus,
+    VehicleKind,
+)
+from rowpilot.services.runtime.config import default_vehicle_config, vehicle_config_from_dict
 from rowpilot.services.runtime.errors import ConfigError
-from rowpilot.services.supervisor.core import AlarmCode
-from test_supervisor_core import Rig, fix
+from rowpilot.services.supervisor.core import AlarmCode, Outputs, Supervisor, SupervisorParams
+
+T0 = 1_700_000_000.0
+
+
+def fix() -> GnssFix:
+    return GnssFix(stamp=T0, lat_deg=30.0, lon_deg=114.0, alt_m=20.0, quality=4, sats=20, speed_mps=1.0)
+
+
+class Rig:
+    """A supervisor fed the streams of a healthy wheeled vehicle every 20 ms."""
+
+    def __init__(self) -> None:
+        params = SupervisorParams.from_config(default_vehicle_config("t1", VehicleKind.WHEELED))
+        self.sup = Supervisor(params, T0)
+        self.now = T0
+        self.counter = 0
+        self.fix = fix()
+        for name in params.required_services:
+            self.sup.on_liveliness(name, True, T0)
+
+    @classmethod
+    def create(cls) -> "Rig":
+        return cls()
+
+    def run(self, duration_s: float, step_s: float = 0.02) -> list[Outputs]:
+        out: list[Outputs] = []
+        end = self.now + duration_s
+        while self.now < end - 1e-9:
+            self.now += step_s
+            s, now = self.sup, self.now
+            self.counter = (self.counter + 1) % 16
+            out += [s.on_fix(self.fix, now), s.on_heading(GnssHeading(stamp=now, heading_deg=90.0, quality=4), now),
+                    s.on_attitude(CompassAttitude(stamp=now, heading_deg=90.0), now),
+                    s.on_nav_state(NavState(stamp=now, xte_m=0.0, heading_error_deg=0.0, segment=0, progress=0.1,
+                                            done=False, ready=True), now),
+                    s.on_steer_request(now),
+                    s.on_steer_status(SteerStatus(stamp=now, mode=s.mode, torque_mv=0.0, counter=self.counter,
+                                                  link_ok=True), now),
+                    s.tick(now)]
+        return out
 
 
 def engage(rig: Rig):

@@ -15,8 +15,9 @@ from dataclasses import dataclass
 
 from rowpilot.protocol.angles import wrap_heading_deg
 from rowpilot.protocol.geodesy import LocalFrame
-from rowpilot.protocol.messages import GgaFixQuality, GnssFix, GnssHeading, GnssSky, SkySatellite
+from rowpilot.protocol.messages import GgaFixQuality, GnssFix, GnssHeading, GnssSky, RtcmFrames, SkySatellite
 from rowpilot.protocol.nmea import GnssEpoch
+from rowpilot.protocol.rtcm import RtcmError, check_frame
 
 
 @dataclass(frozen=True)
@@ -139,3 +140,51 @@ class GnssCore:
             integrity_up_m=epoch.integrity_alt_m,
             modes=epoch.gns_modes,
         )
+
+
+@dataclass
+class RtcmForwardStats:
+    frames: int = 0  # written to the receiver
+    bytes: int = 0
+    bad_frames: int = 0  # refused (never written): not a whole, CRC-checked RTCM 3 frame
+    dropped_backlog: int = 0  # not written: the line is still sending older corrections
+    seq_gaps: int = 0  # gnss/rtcm messages missed (a publisher's seq jumped)
+
+
+class RtcmForwarder:
+    """What of gnss/rtcm goes to the receiver's port (``rowpilot gnss`` owns it).
+
+    Each frame is checked again (preamble, length, CRC-24Q): whatever another
+    process published, the receiver only ever gets whole RTCM 3 frames. When
+    the line still holds more than ``max_backlog_bytes`` unsent (a 9600 baud
+    line cannot carry a busy caster), new frames are dropped rather than
+    queued: a correction is worth nothing late, and queueing would delay the
+    fresh ones behind the stale.
+    """
+
+    def __init__(self, max_backlog_bytes: int = 4096) -> None:
+        self.max_backlog_bytes = max_backlog_bytes
+        self.stats = RtcmForwardStats()
+        self._seq: dict[str, int] = {}
+        self.last_error = ""
+
+    def to_write(self, message: RtcmFrames, backlog_bytes: int) -> bytes:
+        previous = self._seq.get(message.source)
+        if previous is not None and message.seq > previous + 1:
+            self.stats.seq_gaps += message.seq - previous - 1
+        self._seq[message.source] = message.seq
+        out = bytearray()
+        for frame in message.frames:
+            try:
+                check_frame(frame)
+            except RtcmError as err:
+                self.stats.bad_frames += 1
+                self.last_error = str(err)
+                continue
+            if backlog_bytes + len(out) + len(frame) > self.max_backlog_bytes:
+                self.stats.dropped_backlog += 1
+                continue
+            out += frame
+            self.stats.frames += 1
+            self.stats.bytes += len(frame)
+        return bytes(out)

@@ -2,6 +2,9 @@
 as ``socket://host:port``) and publishes ``gnss/fix`` once per epoch and
 ``gnss/heading`` when the receiver gives dual-antenna heading.
 
+Corrections: gnss/rtcm (whole RTCM 3 frames, checked again) are written to the
+receiver, since this service owns its port.
+
 Data path: SerialLink (receipt stamp) -> NmeaDecoder -> EpochAssembler ->
 GnssCore -> publish, all on the event loop, with no queue in between so the
 sentence-to-publish latency is one parse and one put.
@@ -14,11 +17,15 @@ import asyncio
 import dataclasses
 import logging
 
+from rowpilot.protocol import messages as m
 from rowpilot.protocol.keys import Signal
 from rowpilot.protocol.nmea import EpochAssembler, EpochAssemblerParams, NmeaDecoder
-from rowpilot.services.gnss.core import GnssCore, GnssParams
+from rowpilot.services.gnss.core import GnssCore, GnssParams, RtcmForwarder
+from rowpilot.services.runtime.bus import Overflow
+from rowpilot.services.runtime.errors import DeviceError
 from rowpilot.services.runtime.serial_link import SerialLink, SerialSettings
 from rowpilot.services.runtime.config import VehicleConfig, replace_section
+from rowpilot.services.runtime.errors import ConfigError
 from rowpilot.services.runtime.service import ServiceContext, run_service
 
 log = logging.getLogger(__name__)
@@ -28,11 +35,26 @@ POLL_PERIOD_S = 0.02
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", help="device path or pyserial URL (overrides the config)")
     parser.add_argument("--baud", type=int, help="baud rate (overrides the config)")
+    parser.add_argument("--origin", metavar="LAT,LON[,ALT]",
+                        help="local frame origin in deg, deg, m (overrides the config's gnss.origin_*): "
+                             "the mission's, so that positions and its path share one frame")
+
+
+def _origin(value: str) -> dict[str, float]:
+    try:
+        parts = [float(v) for v in value.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (2, 3):
+        raise ConfigError(f"--origin {value!r}: expected LAT,LON or LAT,LON,ALT (deg, deg, m)")
+    return dict(zip(("origin_lat_deg", "origin_lon_deg", "origin_alt_m"), parts))
 
 
 def run(args: argparse.Namespace) -> int:
     def overrides(cfg: VehicleConfig) -> VehicleConfig:
-        g = replace_section(cfg.gnss, port=args.port or cfg.gnss.port, baud=args.baud or cfg.gnss.baud)
+        origin = _origin(args.origin) if args.origin else {}
+        g = replace_section(cfg.gnss, source="--origin" if origin else "override",
+                            port=args.port or cfg.gnss.port, baud=args.baud or cfg.gnss.baud, **origin)
         return replace_section(cfg, gnss=g)
 
     return run_service("gnss", args, main, adjust=overrides)
@@ -107,6 +129,30 @@ async def main(ctx: ServiceContext) -> None:
             publish(assembler.poll(ctx.clock()))
             _export(ctx, decoder, assembler)  # counters for diagnostics, off the hot path
 
+    forwarder = RtcmForwarder()
+    rtcm_in = ctx.bus.subscribe(ctx.keys.key(Signal.GNSS_RTCM), maxsize=64, overflow=Overflow.DROP_OLDEST)
+
+    async def corrections() -> None:
+        # gnss/rtcm (rowpilot ntrip, a base station, a radio, a file) to the
+        # receiver: this service owns the port, so it writes them.
+        async for sample in rtcm_in:
+            msg = ctx.decode(sample, m.RtcmFrames, "gnss/rtcm")
+            ctx.diag.set_drops("gnss/rtcm", rtcm_in.dropped)
+            if msg is None:
+                continue
+            data = forwarder.to_write(msg, link.out_waiting())
+            if data and link.connected:
+                try:
+                    link.write(data)
+                except DeviceError as err:
+                    ctx.diag.count("rtcm_write_errors")
+                    log.debug("gnss: %s", err)
+            elif data:
+                ctx.diag.count("rtcm_not_connected")
+            for name, value in dataclasses.asdict(forwarder.stats).items():
+                ctx.diag.counters[f"rtcm_{name}"] = value
+
     async with asyncio.TaskGroup() as tg:
         tg.create_task(link.run())
         tg.create_task(poll())
+        tg.create_task(corrections())

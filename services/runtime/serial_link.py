@@ -68,6 +68,16 @@ class SerialLink:
             raise DeviceError(f"write to {self.settings.port} failed: {err}") from err
         self.bytes_out += len(data)
 
+    def out_waiting(self) -> int:
+        """Bytes written and not yet sent on the line (0 when unknown or closed)."""
+        port = self._port
+        if port is None:
+            return 0
+        try:
+            return int(port.out_waiting)
+        except (serial.SerialException, OSError, NotImplementedError, AttributeError, TypeError):
+            return 0
+
     async def run(self) -> None:
         delay = self.settings.backoff_initial_s
         logged_down = False

@@ -1,0 +1,60 @@
+"""``rowpilot gnss`` writes gnss/rtcm to the receiver's port: whole, checked
+RTCM 3 frames only (RtcmForwarder), end to end through Zenoh and a pty."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import pytest
+
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.protocol.rtcm import RtcmFramer, build_frame
+from rowpilot.services.gnss.core import RtcmForwarder
+from rowpilot.services.runtime.bus import ZenohBus
+from rowpilot.services.runtime.config import ZenohSettings
+from support.pty_device import PtyDevice
+
+
+def frame(number: int, size: int, fill: int = 0) -> bytes:
+    return build_frame(bytes((number >> 4, (number & 0x0F) << 4)) + bytes([fill]) * size)
+
+
+def test_forwarder_writes_only_checked_frames_and_counts_the_rest() -> None:
+    good = [frame(1005, 17), frame(1077, 200, 7)]
+    bad = good[1][:-1] + b"\x00"
+    fw = RtcmForwarder(max_backlog_bytes=1000)
+    out = fw.to_write(m.RtcmFrames(stamp=1.0, source="ntrip", seq=1, frames=(good[0], bad, good[1])), 0)
+    assert out == good[0] + good[1]
+    assert (fw.stats.frames, fw.stats.bad_frames) == (2, 1) and "CRC" in fw.last_error
+    # A line still busy with 900 bytes: the 208-byte frame would exceed the backlog.
+    assert fw.to_write(m.RtcmFrames(stamp=2.0, source="ntrip", seq=4, frames=(good[1],)), 900) == b""
+    assert fw.stats.dropped_backlog == 1 and fw.stats.seq_gaps == 2
+
+
+@pytest.mark.integration
+async def test_gnss_service_writes_gnss_rtcm_to_the_receiver(tmp_path, router_endpoint, processes) -> None:
+    dev = PtyDevice(tmp_path / "ttyGNSS")
+    keys = KeySpace("rtcmtest")
+    bus = await ZenohBus.connect(ZenohSettings(connect=(router_endpoint,)))
+    try:
+        diag = bus.subscribe(keys.diagnostics("gnss"), maxsize=8)
+        processes.rowpilot("gnss", "--vehicle", keys.vehicle, "--port", str(dev.link), "--connect",
+                           router_endpoint, "--log-level", "WARNING")
+        await asyncio.wait_for(diag.get(), 20)  # up and subscribed
+        pub = bus.publisher(keys.key(Signal.GNSS_RTCM))
+        frames = [frame(1005, 17), frame(1074, 120, 3), frame(1084, 90, 9), frame(1230, 6)]
+        framer, got, seq = RtcmFramer(), [], 0
+        deadline = time.monotonic() + 20
+        while len(got) < 8 and time.monotonic() < deadline:
+            seq += 1
+            broken = frames[1][:10] + b"\xff" + frames[1][11:]
+            pub.send(m.RtcmFrames(stamp=time.time(), source="test", seq=seq, frames=(frames[0], broken, frames[1])))
+            await asyncio.sleep(0.1)
+            got += framer.feed(dev.read_available())
+        assert got[:2] == [frames[0], frames[1]] and set(got) == {frames[0], frames[1]}
+        assert framer.stats.bad_crc == 0 and framer.stats.garbage_bytes == 0  # nothing broken reached the port
+    finally:
+        bus.close()
+        dev.close()
