@@ -32,6 +32,7 @@ COMMANDS: tuple[Command, ...] = (
     Command("replay", "rowpilot.services.recorder.replay", "replay an MCAP recording onto Zenoh"),
     Command("report", "rowpilot.services.recorder.report", "paper-style report from an MCAP recording"),
     Command("monitor", "rowpilot.services.monitor.main", "live terminal dashboard of a vehicle"),
+    Command("web", "rowpilot.services.web.server", "cab display in the browser: map, lightbar, engage (HTTP + WebSocket)"),
     Command("calibrate", "rowpilot.services.steering.calibrate", "wheel-angle sensor calibration procedure"),
     Command("plan", "rowpilot.services.planner.main", "coverage plan from a field boundary: mission, GeoJSON, PNG, metrics"),
     Command("bench", "rowpilot.bench.main", "benchmarks (sensors, tracking, steering, safety, footprint)"),

@@ -38,6 +38,7 @@ GROUPS: dict[str, tuple[str, ...]] = {
     "rowpilot.sim": ("sim",),
     "rowpilot.services.recorder": ("tools",),
     "rowpilot.services.monitor": ("tools",),
+    "rowpilot.services.web": ("tools",),
     "rowpilot.services.steering.calibrate": ("tools",),
     "rowpilot.services.planner": ("plan",),
     "rowpilot.bench": ("sim", "tools"),
@@ -352,6 +353,15 @@ def test_wheel_holds_every_module_and_the_dbc(wheel):
     assert dbcs
     for dbc in dbcs:
         assert f"rowpilot/protocol/{dbc.name}" in names
+
+
+def test_wheel_holds_the_web_page(wheel):
+    """rowpilot web serves its page from the package (no CDN, no build step)."""
+    names = set(wheel.namelist())
+    assets = sorted(p.name for p in (REPO / "services" / "web" / "static").iterdir() if p.is_file())
+    assert {"index.html", "app.js", "style.css"} <= set(assets)
+    for name in assets:
+        assert f"rowpilot/services/web/static/{name}" in names
 
 
 def test_wheel_metadata_declares_the_groups_and_the_command(wheel):

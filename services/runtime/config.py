@@ -346,6 +346,33 @@ class SecurityConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw
     grant_key_file: Annotated[str, Meta(pattern=_NON_BLANK, description="a non-empty path")] = "rowpilot-grant.key"
 
 
+class WebConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """``rowpilot web``, the cab display (docs/web.md).
+
+    ``http``: where the page is served (localhost unless told otherwise).
+    ``password`` / ``token``: the secrets a login takes (either; "" = none): with
+    neither, the page is view-only. A config holding one must be readable only
+    by the web server's user. ``view_login``: viewing needs a login too.
+    ``implement_width_m``: the swath drawn behind the vehicle (0: its own width).
+    """
+
+    http: Annotated[str, Meta(pattern=r"^\S+:\d{1,5}$", description="HOST:PORT, e.g. 127.0.0.1:8080")] = \
+        "127.0.0.1:8080"
+    password: str = ""
+    token: str = ""
+    view_login: bool = False
+    push_hz: Annotated[float, Meta(ge=0.5, le=10.0, description="the page is pushed at most 10 Hz")] = 10.0
+    session_ttl_s: Annotated[float, Meta(ge=60.0, le=7 * 86400.0)] = 12 * 3600.0
+    engage_timeout_s: Annotated[float, Meta(gt=0.0, le=10.0)] = 2.0
+    implement_width_m: Annotated[float, Meta(ge=0.0, le=60.0)] = 0.0
+
+    def __post_init__(self) -> None:
+        for key in ("password", "token"):
+            value = getattr(self, key)
+            if value and (len(value) < 8 or value != value.strip()):
+                raise InvalidValue(key, "***", "at least 8 characters without surrounding blanks, or empty (none)")
+
+
 class VehicleConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     """The whole file: ``id`` and ``kind`` from its ``[vehicle]`` table, one field per section."""
 
@@ -365,6 +392,7 @@ class VehicleConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_
     launch: LaunchConfig = LaunchConfig()
     security: SecurityConfig = SecurityConfig()
     ntrip: NtripConfig = NtripConfig()
+    web: WebConfig = WebConfig()
 
 
 T = TypeVar("T", bound=msgspec.Struct)

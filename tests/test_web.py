@@ -1,0 +1,504 @@
+"""rowpilot web without a browser: the page model, the controls, logins, the push
+(newest only, a slow page never slows the others), the HTTP API and the command.
+
+The browser itself is tests/test_web_browser.py."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+import subprocess
+import sys
+
+import pytest
+from aiohttp.test_utils import TestClient, TestServer
+
+from rowpilot.protocol import messages as m
+from rowpilot.protocol.keys import KeySpace, Signal
+from rowpilot.services.monitor.state import Fleet, MonitorParams
+from rowpilot.services.runtime.bus import FakeBus
+from rowpilot.services.runtime.config import WebConfig, default_vehicle_config, replace_section
+from rowpilot.services.runtime.errors import ConfigError
+from rowpilot.services.web import model, server
+from support.examples import EXAMPLES
+
+T0 = 1000.0
+KEYS = KeySpace("v1")
+STATIC = server.STATIC_DIR
+
+
+class Clock:
+    def __init__(self, t: float = T0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _fleet(*signals: Signal, now: float = T0) -> Fleet:
+    fleet = Fleet(MonitorParams(), now - 1.0, "v1")
+    for sig in signals:
+        fleet.ingest(KEYS.key(sig), m.encode(EXAMPLES[sig]), now)
+    return fleet
+
+
+def _outline() -> model.Outline:
+    return model.outline_for(m.VehicleKind.WHEELED, wheelbase_m=2.8, kingpin_track_m=1.6, tracked_length_m=1.9,
+                             tracked_width_m=1.8)
+
+
+# -- the model ------------------------------------------------------------------------
+
+
+def test_vehicle_state_carries_what_the_page_draws():
+    fleet = _fleet(Signal.GNSS_FIX, Signal.NAV_STATE, Signal.SUPERVISOR_MODE, Signal.STEER_COMMAND,
+                   Signal.STEER_STATUS, Signal.GNSS_HEADING, Signal.SUPERVISOR_ALARM)
+    fleet.liveliness(KEYS.health("supervisor"), True, T0)
+    doc = model.vehicle_state(fleet.vehicles["v1"], T0 + 0.5, _outline())
+    json.dumps(doc)  # JSON-ready
+    fix, nav = EXAMPLES[Signal.GNSS_FIX], EXAMPLES[Signal.NAV_STATE]
+    assert doc["reachable"] and doc["supervisor_alive"]
+    assert doc["pose"] == {"east_m": fix.east_m, "north_m": fix.north_m, "heading_deg": 90.25}
+    assert doc["nav"]["xte_m"] == nav.xte_m and doc["nav"]["stamp"] == nav.stamp and doc["nav"]["row"] == 1
+    assert doc["gnss"]["quality_name"] == "RTK_FIXED" and doc["gnss"]["sats"] == 18
+    assert doc["gnss"]["diff_age_s"] == 1.0
+    assert doc["mode"] == "auto" and doc["mode_reason"] == "engaged by operator"
+    assert doc["steer"] == {"what": "wheel angle", "commanded_deg": 12.5, "measured_deg": -0.4, "requested_deg": None,
+                            "ecu_mode": "manual", "link_ok": True, "faults": ["comms_timeout"], "torque_mv": 120.0,
+                            "age_s": 0.5}
+    assert doc["alarms"] == [{"code": "TORQUE_OVERRIDE", "severity": "warning",
+                              "message": "driver torque 950 mV beyond 800 mV", "state": "ACTIVE"}]
+    assert doc["outline"]["implement_width_m"] == doc["outline"]["width_m"] == 2.0
+    assert [s["name"] for s in doc["services"]] == ["supervisor"]
+
+
+def test_an_empty_vehicle_is_drawable():
+    fleet = Fleet(MonitorParams(), T0, "v1")
+    doc = model.vehicle_state(fleet.vehicles["v1"], T0)
+    assert doc["pose"] is None and doc["nav"] is None and doc["mode"] is None and not doc["reachable"]
+    json.dumps(doc)
+
+
+def test_tracked_steering_is_target_vs_measured_heading():
+    fleet = Fleet(MonitorParams(), T0, "v1")
+    fleet.ingest(KEYS.key(Signal.STEER_COMMAND), m.encode(m.SteerCommand(
+        stamp=T0, kind=m.VehicleKind.TRACKED, mode=m.Mode.AUTO, target_angle_deg=-4.0, target_heading_deg=359.0)), T0)
+    fleet.ingest(KEYS.key(Signal.STEER_STATUS), m.encode(m.SteerStatus(stamp=T0, mode=m.Mode.AUTO,
+                                                                        heading_deg=2.0)), T0)
+    assert model.steering_pair(fleet.vehicles["v1"]) == ("heading", -1.0, 2.0)
+
+
+def test_steer_history_keeps_30_s_and_restarts_on_another_quantity():
+    h = model.SteerHistory()
+    for i in range(400):
+        h.add(T0 + i * 0.1, "wheel angle", float(i), float(i) / 2)
+    doc = h.as_json()
+    assert doc["what"] == "wheel angle"
+    assert doc["samples"][-1][0] - doc["samples"][0][0] <= model.STEER_HISTORY_S
+    assert len(doc["samples"]) in (300, 301)
+    h.add(T0 + 50.0, "heading", 1.0, 2.0)
+    assert h.as_json()["samples"] == [[T0 + 50.0, 1.0, 2.0]]
+    h.add(T0 + 51.0, "heading", None, None)  # nothing to draw: not a sample
+    assert len(h.samples) == 1
+
+
+def test_plan_json_rounds_to_the_millimetre():
+    plan = m.NavPlan(stamp=T0, mission_id="p", segments=[m.PlanSegment(kind="row", row=0,
+                                                                       points=[(0.12345, 1.0), (0.0, 70.00049)])])
+    assert model.plan_json(plan) == {"mission_id": "p", "segments": [
+        {"kind": "row", "row": 0, "points": [[0.123, 1.0], [0.0, 70.0]]}]}
+    assert model.plan_json(None) is None
+
+
+def _state(mode="manual", reachable=True, supervisor=True, alarms=()):
+    return {"mode": mode, "reachable": reachable, "supervisor_alive": supervisor,
+            "alarms": [{"code": c, "severity": "critical", "message": "", "state": s} for c, s in alarms]}
+
+
+@pytest.mark.parametrize("state, access, expect", [
+    (_state(), model.Access(False, False), "control off: no login set"),
+    (_state(), model.Access(True, False), "log in to engage"),
+    (None, model.Access(True, True), "no vehicle seen yet"),
+    (_state(reachable=False), model.Access(True, True), "vehicle unreachable"),
+    (_state(supervisor=False), model.Access(True, True), "no supervisor alive"),
+    (_state(), model.Access(True, True, denied=True), "not permitted for this network identity"),
+    (_state(), model.Access(True, True, pending="engage"), "waiting for the supervisor (engage)"),
+])
+def test_controls_say_why_they_are_off(state, access, expect):
+    ctl = model.controls(state, access)
+    for action in ("engage", "disengage", "ack"):
+        assert not ctl[action]["enabled"]
+        assert ctl[action]["reason"].startswith(expect)
+    assert not ctl["nudge"]["enabled"] and ctl["nudge"]["reason"] == model.NUDGE_UNAVAILABLE
+
+
+def test_controls_follow_the_mode_and_the_latched_alarms():
+    logged = model.Access(True, True)
+    manual = model.controls(_state(), logged)
+    assert manual["engage"]["enabled"] and not manual["disengage"]["enabled"]
+    assert manual["ack"] == {"enabled": False, "reason": "no latched alarm"}
+    auto = model.controls(_state("auto"), logged)
+    assert not auto["engage"]["enabled"] and auto["disengage"]["enabled"]
+    assert auto["ack"]["reason"] == "in auto: disengage first"
+    latched = model.controls(_state(alarms=[("GNSS_NOT_RTK_FIXED", "LATCHED")]), logged)
+    assert latched["ack"]["enabled"]
+    active_only = model.controls(_state(alarms=[("GNSS_NOT_RTK_FIXED", "ACTIVE")]), logged)
+    assert not active_only["ack"]["enabled"]
+
+
+def test_acknowledging_is_a_manual_request():
+    assert model.ACTIONS == {"engage": m.Mode.AUTO, "disengage": m.Mode.MANUAL, "ack": m.Mode.MANUAL}
+
+
+# -- config ---------------------------------------------------------------------------
+
+
+def test_web_config_defaults_bind_localhost_with_no_login():
+    cfg = default_vehicle_config("v1").web
+    assert cfg.http == "127.0.0.1:8080" and cfg.password == "" and cfg.token == ""
+    assert cfg.push_hz == 10.0 and not cfg.view_login
+
+
+@pytest.mark.parametrize("change, needle", [
+    ({"push_hz": 11.0}, "web.push_hz = 11.0 must be a number in [0.5, 10]"),
+    ({"password": "short"}, "web.password = '***' must be at least 8 characters"),
+    ({"token": " padded-token "}, "web.token = '***' must be at least 8 characters"),
+    ({"http": "localhost"}, "web.http = 'localhost' must be HOST:PORT"),
+    ({"session_ttl_s": 1.0}, "web.session_ttl_s = 1.0 must be a number in [60, 604800] s"),
+])
+def test_web_config_ranges(change, needle):
+    with pytest.raises(ConfigError) as err:
+        replace_section(default_vehicle_config("v1"), web={**msgspec_builtins(WebConfig()), **change})
+    assert needle in str(err.value)
+    assert "short" not in str(err.value) and "padded" not in str(err.value)  # secrets never echoed
+
+
+def msgspec_builtins(obj):
+    import msgspec
+
+    return msgspec.to_builtins(obj)
+
+
+@pytest.mark.parametrize("text, expect", [("127.0.0.1:8080", ("127.0.0.1", 8080)), ("0.0.0.0:0", ("0.0.0.0", 0)),
+                                          ("[::1]:9000", ("::1", 9000))])
+def test_parse_http(text, expect):
+    assert server.parse_http(text) == expect
+
+
+@pytest.mark.parametrize("text", ["8080", "host:", ":80", "h:99999", "h:x"])
+def test_parse_http_refuses(text):
+    with pytest.raises(ValueError, match="HOST:PORT"):
+        server.parse_http(text)
+
+
+# -- logins ---------------------------------------------------------------------------
+
+
+def test_logins_take_the_password_or_the_token_and_back_off_after_a_failure():
+    clock = Clock()
+    logins = server.Logins(WebConfig(password="cab-password", token="kiosk-token-123", session_ttl_s=60.0), clock)
+    assert logins.configured
+    sid, _ = logins.login("cab-password")
+    assert sid and logins.who(sid) == "password"
+    assert logins.check_secret("kiosk-token-123") == "token"
+    assert logins.login("wrong-guess") == (None, 0.0)
+    sid2, retry = logins.login("cab-password")  # within the back-off: refused, even when right
+    assert sid2 is None and retry == pytest.approx(server.LOGIN_BACKOFF_S)
+    clock.t += server.LOGIN_BACKOFF_S
+    sid3, _ = logins.login("kiosk-token-123")
+    assert logins.who(sid3) == "token"
+    clock.t += 60.0  # sessions expire
+    assert logins.who(sid) is None and logins.who(sid3) is None
+    logins.logout(sid3)
+    assert not server.Logins(WebConfig(), clock).configured
+    assert server.Logins(WebConfig(), clock).login("") == (None, 0.0)
+
+
+# -- the push -------------------------------------------------------------------------
+
+
+class _Ws:
+    """A page's socket: records what it is sent; ``stall`` makes every send hang."""
+
+    def __init__(self, stall: bool = False) -> None:
+        self.sent: list[dict] = []
+        self.stall = stall
+        self.closed = False
+
+    async def send_str(self, text: str) -> None:
+        if self.stall:
+            await asyncio.Event().wait()
+        self.sent.append(json.loads(text))
+
+    async def close(self) -> None:
+        self.closed = True
+
+
+def _hub(clock: Clock, bus: FakeBus, web: WebConfig = WebConfig()) -> server.Hub:
+    cfg = default_vehicle_config("v1")
+    hub = server.Hub(web, "v1", server._outline_factory(cfg), clock=clock)
+    hub.attach(bus)
+    return hub
+
+
+async def _publish(bus: FakeBus, clock: Clock, xte: float) -> None:
+    for sig in (Signal.GNSS_FIX, Signal.SUPERVISOR_MODE, Signal.STEER_COMMAND, Signal.STEER_STATUS, Signal.NAV_PLAN):
+        bus.deliver(KEYS.key(sig), m.encode(EXAMPLES[sig]))
+    nav = EXAMPLES[Signal.NAV_STATE]
+    bus.deliver(KEYS.key(Signal.NAV_STATE), m.encode(m.NavState(
+        stamp=nav.stamp, xte_m=xte, heading_error_deg=0.0, segment=0, progress=0.1, done=False)))
+    await asyncio.sleep(0)
+
+
+async def test_a_slow_page_skips_states_and_never_holds_back_the_others():
+    clock = Clock()
+    bus = FakeBus(clock=clock)
+    hub = _hub(clock, bus)
+    fast, slow = server.Page(_Ws(), None, None), server.Page(_Ws(stall=True), None, None)
+    hub.pages |= {fast, slow}
+    tasks = [asyncio.ensure_future(p.send_loop()) for p in (fast, slow)]
+    try:
+        for i in range(50):
+            clock.t += 0.1
+            await _publish(bus, clock, 0.01 * i)
+            hub.push(clock.t)
+            for _ in range(50):  # let the fast page's sender run (it must not need more than that)
+                if fast.ws.sent and fast.ws.sent[-1]["type"] == "state" and \
+                        fast.ws.sent[-1]["state"]["nav"]["xte_m"] == round(0.01 * i, 4):
+                    break
+                await asyncio.sleep(0)
+        states = [d for d in fast.ws.sent if d["type"] == "state"]
+        assert len(states) == 50  # every push, in order, newest state each time
+        assert [d["state"]["nav"]["xte_m"] for d in states] == [round(0.01 * i, 4) for i in range(50)]
+        # The stalled page holds one message (the newest), not a backlog.
+        pending = slow.take()
+        assert len(pending) == 1 and json.loads(pending[0])["state"]["nav"]["xte_m"] == 0.49
+        assert slow.skipped >= 47 and fast.skipped == 0
+        # The first state came after the plan, track and history of the vehicle, once.
+        kinds = [d["type"] for d in fast.ws.sent[:4]]
+        assert kinds == ["track", "history", "plan", "state"]
+        assert sum(d["type"] == "plan" for d in fast.ws.sent) == 1
+    finally:
+        for t in tasks:
+            t.cancel()
+
+
+async def test_a_page_that_stops_reading_is_dropped_after_the_send_timeout(monkeypatch):
+    monkeypatch.setattr(server, "SEND_TIMEOUT_S", 0.05)
+    page = server.Page(_Ws(stall=True), None, None)
+    page.offer("{}")
+    with pytest.raises(TimeoutError):
+        await page.send_loop()
+
+
+async def test_the_pump_pushes_on_a_new_nav_state_at_most_push_hz():
+    """A push follows each nav/state at once; more than push_hz triggers a second
+    are held so that no 1 s window holds more than push_hz pushes."""
+    bus = FakeBus()
+    hub = _hub(Clock(), bus)
+    hub.clock = __import__("time").monotonic
+    times: list[float] = []
+    hub.push = lambda now: times.append(now)  # type: ignore[method-assign]
+    stop = asyncio.Event()
+    pump = asyncio.ensure_future(hub.pump(stop))
+    nav = m.encode(EXAMPLES[Signal.NAV_STATE])
+    loop = asyncio.get_running_loop()
+    start = loop.time()
+    lags = []
+    # 30 Hz of nav/state for 1.5 s.
+    for i in range(45):
+        await asyncio.sleep(max(0.0, start + i / 30 - loop.time()))
+        before = len(times)
+        bus.deliver(KEYS.key(Signal.NAV_STATE), nav)
+        if i < 5:  # the first few go through at once
+            for _ in range(20):
+                await asyncio.sleep(0.001)
+                if len(times) > before:
+                    break
+            lags.append(len(times) > before)
+    stop.set()
+    await pump
+    assert all(lags)
+    for i in range(len(times)):
+        window = [t for t in times if times[i] <= t < times[i] + 1.0]
+        assert len(window) <= 10
+
+
+# -- HTTP -----------------------------------------------------------------------------
+
+
+@pytest.fixture
+async def web_client():
+    clock = Clock()
+    bus = FakeBus(clock=clock)
+    hub = _hub(clock, bus, WebConfig(password="cab-password"))
+    srv = server.WebServer(hub, engage_timeout_s=0.2)
+    client = TestClient(TestServer(srv.app))
+    await client.start_server()
+    try:
+        yield client, hub, bus, clock
+    finally:
+        await client.close()
+
+
+async def _supervisor(bus: FakeBus, accept: bool) -> asyncio.Task:
+    requests = bus.queryable(KEYS.key(Signal.SUPERVISOR_ENGAGE))
+
+    async def serve():
+        async for req in requests:
+            ask = m.decode(req.payload, m.EngageRequest)
+            ok = accept or ask.mode is m.Mode.MANUAL
+            req.reply(m.encode(m.EngageReply(accepted=ok, reason=f"{'granted' if ok else 'refused: GNSS_STALE'} "
+                                                                 f"for {ask.requester}", mode=ask.mode if ok else
+                                             m.Mode.MANUAL)))
+
+    return asyncio.ensure_future(serve())
+
+
+async def test_the_page_and_its_assets_are_served_with_a_strict_policy(web_client):
+    client, *_ = web_client
+    resp = await client.get("/")
+    assert resp.status == 200 and "text/html" in resp.headers["Content-Type"]
+    assert resp.headers["Content-Security-Policy"].startswith("default-src 'self'")
+    assert resp.headers["X-Frame-Options"] == "DENY"
+    html = await resp.text()
+    for asset in re.findall(r'(?:href|src)="(/static/[^"]+)"', html):
+        r = await client.get(asset)
+        assert r.status == 200, asset
+    # Nothing from elsewhere: no CDN, no font service, no absolute URL.
+    for path in STATIC.iterdir():
+        assert not re.search(r"https?://", path.read_text()), path.name
+    assert (await client.get("/static/../server.py")).status in (403, 404)
+
+
+async def test_control_needs_a_login_and_goes_through_supervisor_engage(web_client):
+    client, hub, bus, clock = web_client
+    sup = await _supervisor(bus, accept=True)
+    bus.liveliness_token(KEYS.health("supervisor"))
+    await _publish(bus, clock, 0.02)
+    hub.push(clock.t)
+    try:
+        r = await client.post("/api/action", json={"action": "engage", "vehicle": "v1"})
+        assert r.status == 401 and (await r.json())["error"] == "log in to engage"
+        r = await client.post("/api/login", json={"secret": "cab-password"},
+                              headers={"Origin": "http://evil.example"})
+        assert r.status == 403  # cross-site: refused before the password is even looked at
+        r = await client.post("/api/login", json={"secret": "nope"})
+        assert r.status == 401
+        r = await client.post("/api/login", json={"secret": "cab-password"})
+        assert r.status == 429 and "Retry-After" in r.headers
+        clock.t += server.LOGIN_BACKOFF_S
+        r = await client.post("/api/login", json={"secret": "cab-password"})
+        assert r.status == 200
+        cookie = r.headers["Set-Cookie"]
+        assert "HttpOnly" in cookie and "SameSite=Strict" in cookie
+        r = await client.post("/api/action", json={"action": "engage", "vehicle": "v1"},
+                              headers={"Origin": "http://evil.example"})
+        assert r.status == 403
+        r = await client.post("/api/action", json={"action": "engage", "vehicle": "v1"})
+        doc = await r.json()
+        assert r.status == 200 and doc["accepted"] and doc["mode"] == "auto"
+        assert re.match(r"granted for web:password@", doc["reason"])
+        assert doc["text"].startswith("engage accepted: granted for web:password@")
+        r = await client.post("/api/action", json={"action": "ack", "vehicle": "v1"})
+        assert (await r.json())["mode"] == "manual"
+        r = await client.post("/api/action", json={"action": "steer-left", "vehicle": "v1"})
+        assert r.status == 400
+        r = await client.post("/api/action", json={"action": "engage", "vehicle": "v2"})
+        assert r.status == 404
+        # The token of the config works for scripts too (Bearer), without a session.
+        client.session.cookie_jar.clear()
+        r = await client.post("/api/action", json={"action": "disengage", "vehicle": "v1"},
+                              headers={"Authorization": "Bearer cab-password"})
+        assert r.status == 200
+        r = await client.post("/api/logout")
+        assert r.status == 200
+    finally:
+        sup.cancel()
+
+
+async def test_a_refusal_is_shown_as_the_supervisor_gave_it(web_client):
+    client, hub, bus, clock = web_client
+    sup = await _supervisor(bus, accept=False)
+    bus.liveliness_token(KEYS.health("supervisor"))
+    await _publish(bus, clock, 0.02)
+    hub.push(clock.t)
+    try:
+        clock.t += 5.0
+        r = await client.post("/api/login", json={"secret": "cab-password"})
+        assert r.status == 200
+        r = await client.post("/api/action", json={"action": "engage", "vehicle": "v1"})
+        doc = await r.json()
+        assert not doc["accepted"] and doc["text"].startswith("engage refused: GNSS_STALE for web:password@")
+        # ... and every page of that vehicle shows it with its next push.
+        page = server.Page(_Ws(), None, None)
+        hub.pages.add(page)
+        hub.push(clock.t)
+        state = json.loads(page.take()[-1])
+        assert state["controls"]["last"]["text"] == doc["text"]
+    finally:
+        sup.cancel()
+
+
+async def test_no_reply_while_the_supervisor_lives_turns_the_controls_off(web_client):
+    client, hub, bus, clock = web_client
+    bus.liveliness_token(KEYS.health("supervisor"))  # alive, but nothing answers (an ACL drop)
+    await _publish(bus, clock, 0.0)
+    hub.push(clock.t)
+    clock.t += 5.0
+    await client.post("/api/login", json={"secret": "cab-password"})
+    await _publish(bus, clock, 0.0)
+    hub.push(clock.t)
+    r = await client.post("/api/action", json={"action": "engage", "vehicle": "v1"})
+    assert not (await r.json())["replied"]
+    page = server.Page(_Ws(), hub.logins.login("cab-password")[0], None)
+    hub.pages.add(page)
+    hub.push(clock.t)
+    ctl = json.loads(page.take()[-1])["controls"]
+    assert not ctl["engage"]["enabled"] and ctl["engage"]["reason"].startswith("not permitted")
+
+
+async def test_websocket_streams_state_and_view_login_closes_it():
+    clock = Clock()
+    bus = FakeBus(clock=clock)
+    hub = _hub(clock, bus, WebConfig(password="cab-password", view_login=True))
+    srv = server.WebServer(hub, engage_timeout_s=0.2)
+    async with TestClient(TestServer(srv.app)) as client:
+        r = await client.get("/ws")
+        assert r.status == 401
+        info = await (await client.get("/api/info")).json()
+        assert info["view_login"] and not info["logged_in"]
+        assert (await client.post("/api/login", json={"secret": "cab-password"})).status == 200
+        ws = await client.ws_connect("/ws")
+        await _publish(bus, clock, 0.03)
+        hub.push(clock.t)
+        seen = []
+        while "state" not in seen:
+            msg = await asyncio.wait_for(ws.receive_json(), 2.0)
+            seen.append(msg["type"])
+            if msg["type"] == "state":
+                assert msg["state"]["nav"]["xte_m"] == 0.03
+                assert msg["controls"]["logged_in"] and msg["controls"]["engage"]["reason"] == "no supervisor alive"
+        await ws.send_json({"type": "select", "vehicle": "v1"})
+        await ws.close()
+    r = None
+    assert hub.pages == set()
+
+
+# -- the command ------------------------------------------------------------------------
+
+
+def test_web_is_a_command():
+    out = subprocess.run([sys.executable, "-m", "rowpilot", "--help"], capture_output=True, text=True)
+    assert re.search(r"^\s+web\s+cab display", out.stdout, re.M)
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--http", "nowhere"], "--http 'nowhere': expected HOST:PORT"),
+    (["--connect", "bogus"], "--connect"),
+])
+def test_web_usage_errors_exit_2(argv, needle):
+    out = subprocess.run([sys.executable, "-m", "rowpilot", "web", *argv], capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2, out.stderr
+    assert needle in out.stderr
