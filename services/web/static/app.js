@@ -308,6 +308,7 @@
     banner.hidden = !text;
     banner.textContent = text;
     banner.classList.toggle("warn", warn);
+    document.body.classList.toggle("stale", !app.wsOpen || !!(st && !st.reachable) || !!(srv && !srv.connected));
 
     const fleet = (app.msg && app.msg.fleet) || [];
     const picker = $("picker");
