@@ -37,9 +37,8 @@ from rowpilot.services.runtime.config import default_vehicle_config, replace_sec
 from rowpilot.services.runtime.service import serve
 from rowpilot.sim.ntrip_caster import CasterEmulator, Mountpoint
 from rowpilot.sim.rtcm_source import BaseStation
+from support.ntrip_client import FIX, frames_of, published, run_client
 
-FIX = m.GnssFix(stamp=1.0, lat_deg=39.9012345, lon_deg=116.3054321, alt_m=50.2, quality=4, sats=17, hdop=0.7,
-                utc_tod_s=3723.5)
 
 
 def params(**changes) -> NtripParams:
@@ -156,40 +155,6 @@ def test_bad_caster_text_is_refused() -> None:
 
 
 # -- the client against the caster emulator ---------------------------------------------
-
-
-async def run_client(caster: CasterEmulator, until, timeout_s: float = 15.0, **ntrip) -> FakeBus:
-    """Run the ntrip service on a FakeBus until ``until(bus)`` holds."""
-    cfg = default_vehicle_config("nt")
-    n = replace_section(cfg.ntrip, **{"caster": f"127.0.0.1:{caster.port}", "gga_interval_s": 0.3,
-                                      "stall_timeout_s": 1.0, "backoff_initial_s": 0.1, **ntrip})
-    cfg = replace_section(cfg, ntrip=n)
-    bus, stop = FakeBus(), asyncio.Event()
-    keys = KeySpace("nt")
-
-    async def feed_fixes() -> None:
-        pub = bus.publisher(keys.key(Signal.GNSS_FIX))
-        while not stop.is_set():
-            pub.send(FIX)
-            await asyncio.sleep(0.1)
-
-    async def watch() -> None:
-        deadline = time.monotonic() + timeout_s
-        while not until(bus) and time.monotonic() < deadline:
-            await asyncio.sleep(0.05)
-        stop.set()
-
-    await asyncio.gather(serve("ntrip", cfg, ntrip_main.main, bus=bus, stop=stop), feed_fixes(), watch())
-    return bus
-
-
-def published(bus: FakeBus, signal: Signal, kind: type) -> list:
-    key = KeySpace("nt").key(signal)
-    return [m.decode(p, kind) for k, p in bus.published if k == key]
-
-
-def frames_of(bus: FakeBus) -> list[bytes]:
-    return [f for msg in published(bus, Signal.GNSS_RTCM, m.RtcmFrames) for f in msg.frames]
 
 
 @pytest.mark.parametrize("revision", [1, 2])
