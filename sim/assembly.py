@@ -26,7 +26,7 @@ from rowpilot.sim import tracked, wheeled
 from rowpilot.sim.ecu import EcuFirmware
 from rowpilot.sim.ecu_runner import EcuSimulation, WheeledEcuPlant, ecu_params_for
 from rowpilot.sim.compass_emulator import TcmEmulator, TcmEmulatorParams
-from rowpilot.sim.gnss_emulator import GnssEmulator, GnssEmulatorParams, TrueAntenna
+from rowpilot.sim.gnss_emulator import CorrectionsParams, GnssEmulator, GnssEmulatorParams, TrueAntenna
 from rowpilot.sim.tracked_controller import TrackedControllerEmulator, TrackedControllerParams
 from rowpilot.sim.world import Terrain
 
@@ -49,6 +49,11 @@ class SimSettings:
     side_slope_deg: float = 0.0
     noise: bool = True
     dt_s: float = 0.005
+    # The NTRIP caster emulator on 127.0.0.1:<caster_port> (0: none). With it the
+    # receiver depends on the RTCM written to its port (sim/gnss_emulator.py
+    # CorrectionsModel): fixed only with fresh corrections.
+    caster_port: int = 0
+    corrections_max_age_s: float = 5.0
 
 
 def antenna_position(east_m: float, north_m: float, heading_deg: float, roll_deg: float, pitch_deg: float,
@@ -93,6 +98,9 @@ class VehicleAssembly:
         self.frame = LocalFrame(settings.origin_lat_deg, settings.origin_lon_deg, settings.origin_alt_m)
         self.gnss = GnssEmulator(GnssEmulatorParams(noise=settings.noise), self.frame,
                                  np.random.default_rng(seeds[3]))
+        if settings.caster_port:
+            self.gnss.model_corrections(CorrectionsParams(max_age_s=settings.corrections_max_age_s))
+        self.caster = None  # the running CasterEmulator, set by sim.realtime.gnss_loop
         compass_params = TcmEmulatorParams() if settings.noise else TcmEmulatorParams(
             heading_noise_deg=0.0, pitch_noise_deg=0.0, roll_noise_deg=0.0)
         self.compass = TcmEmulator(compass_params, np.random.default_rng(seeds[4]))
@@ -141,6 +149,15 @@ class VehicleAssembly:
 
     def set_gnss_quality(self, quality: int) -> None:
         self.gnss.set_quality(GgaFixQuality(quality))
+
+    def gnss_rtcm(self, data: bytes, now: float) -> int:
+        """Bytes the gnss service wrote to the receiver (corrections)."""
+        return self.gnss.rtcm_in(data, now)
+
+    def set_corrections_max_age(self, max_age_s: float) -> None:
+        c = self.gnss.corrections
+        if c is not None:
+            c.params = replace(c.params, max_age_s=max_age_s)
 
 
 class TrackedAssembly(VehicleAssembly):

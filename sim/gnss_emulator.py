@@ -25,6 +25,7 @@ import numpy as np
 from rowpilot.protocol.geodesy import LocalFrame
 from rowpilot.protocol.messages import GgaFixQuality
 from rowpilot.protocol.nmea import KNOT_MPS, build_sentence
+from rowpilot.protocol.rtcm import RtcmFramer
 
 # RMS position error per solution type (m, horizontal / vertical). RTK fixed is
 # the spec's; float and autonomous figures are typical receiver specifications.
@@ -48,6 +49,69 @@ class GnssEmulatorParams:
     geoid_separation_m: float = 0.0
     talker: str = "GN"
     noise: bool = True
+
+
+@dataclass(frozen=True)
+class CorrectionsParams:
+    """How the receiver's solution follows its RTCM corrections (assumed,
+    typical of RTK receivers: a fix is held a few seconds into an outage, then
+    float with an error that grows as the corrections age, then the
+    autonomous solution; after they return, float until the ambiguities are
+    fixed again)."""
+
+    max_age_s: float = 5.0  # corrections older than this: RTK fixed -> float
+    float_age_s: float = 30.0  # older than this: float -> single (autonomous)
+    convergence_s: float = 5.0  # fresh corrections for this long: float -> fixed
+
+
+class CorrectionsModel:
+    """The receiver's view of its corrections: bytes written to its port
+    (``rowpilot gnss`` forwarding gnss/rtcm) are framed and CRC-checked like
+    a receiver does; only whole frames count. Times are the caller's clock."""
+
+    def __init__(self, params: CorrectionsParams) -> None:
+        self.params = params
+        self.framer = RtcmFramer()
+        self.last_at: float | None = None
+        self.fresh_since: float | None = None  # start of the current run of fresh corrections
+
+    def feed(self, data: bytes, now: float) -> int:
+        frames = self.framer.feed(data)
+        if frames:
+            if self.last_at is None or now - self.last_at > self.params.max_age_s:
+                self.fresh_since = now
+            self.last_at = now
+        return len(frames)
+
+    def age_s(self, now: float) -> float | None:
+        return None if self.last_at is None else max(0.0, now - self.last_at)
+
+    def quality(self, now: float) -> GgaFixQuality:
+        age = self.age_s(now)
+        p = self.params
+        if age is None or age > p.float_age_s:
+            return GgaFixQuality.GPS
+        if age > p.max_age_s:
+            return GgaFixQuality.RTK_FLOAT
+        assert self.fresh_since is not None
+        return GgaFixQuality.RTK_FIXED if now - self.fresh_since >= p.convergence_s else GgaFixQuality.RTK_FLOAT
+
+    def error_scale(self, now: float) -> float:
+        """Float error grows with the corrections' age past max_age_s (x5 at float_age_s)."""
+        age = self.age_s(now)
+        p = self.params
+        if age is None or age <= p.max_age_s:
+            return 1.0
+        return 1.0 + 4.0 * min(1.0, (age - p.max_age_s) / max(p.float_age_s - p.max_age_s, 1e-6))
+
+
+# Worst first: an injected quality (sim/control) and the corrections' combine to the worse.
+_QUALITY_RANK = {GgaFixQuality.INVALID: 0, GgaFixQuality.GPS: 1, GgaFixQuality.DGPS: 2,
+                 GgaFixQuality.RTK_FLOAT: 3, GgaFixQuality.RTK_FIXED: 4}
+
+
+def worse_quality(a: GgaFixQuality, b: GgaFixQuality) -> GgaFixQuality:
+    return a if _QUALITY_RANK.get(a, 0) <= _QUALITY_RANK.get(b, 0) else b
 
 
 @dataclass(frozen=True)
@@ -80,6 +144,20 @@ class GnssEmulator:
         self._err = np.zeros(3)
         self._last_t: float | None = None
         self.quality = GgaFixQuality.RTK_FIXED
+        # The injected quality (sim/control); with corrections modelled, the
+        # solution is the worse of it and what the corrections allow.
+        self.forced_quality = GgaFixQuality.RTK_FIXED
+        self.corrections: CorrectionsModel | None = None
+        self._error_scale = 1.0
+
+    def model_corrections(self, params: CorrectionsParams) -> CorrectionsModel:
+        """From now on the solution depends on RTCM written to the receiver (:meth:`rtcm_in`)."""
+        self.corrections = CorrectionsModel(params)
+        return self.corrections
+
+    def rtcm_in(self, data: bytes, now: float) -> int:
+        """Bytes the host wrote to the receiver's port; returns the whole RTCM frames in them."""
+        return 0 if self.corrections is None else self.corrections.feed(data, now)
 
     @property
     def period_s(self) -> float:
@@ -88,7 +166,7 @@ class GnssEmulator:
     def _rms(self) -> tuple[float, float]:
         h, v = _ERROR_RMS_M.get(self.quality, (0.0, 0.0))
         ppm = self.params.baseline_to_base_km * 1e3 * 1e-6
-        return h + ppm, v + ppm
+        return (h + ppm) * self._error_scale, (v + ppm) * self._error_scale
 
     def _step_error(self, t: float) -> np.ndarray:
         if not self.params.noise:
@@ -103,6 +181,13 @@ class GnssEmulator:
         return self._err
 
     def set_quality(self, quality: GgaFixQuality) -> None:
+        """Inject a quality. Without a corrections model it is the solution; with
+        one, a limit: the solution is the worse of the two (RTK fixed: no limit)."""
+        self.forced_quality = GgaFixQuality(quality)
+        if self.corrections is None:
+            self._set_solution(self.forced_quality)
+
+    def _set_solution(self, quality: GgaFixQuality) -> None:
         if quality != self.quality:
             self.quality = quality
             self._err = np.zeros(3)  # a new solution: its error starts afresh
@@ -110,6 +195,14 @@ class GnssEmulator:
     def epoch(self, t_unix: float, truth: TrueAntenna) -> bytes:
         """The sentences of the epoch measured at ``t_unix`` (write them latency_s later)."""
         p = self.params
+        diff_age = "1.0"
+        if self.corrections is not None:
+            self._set_solution(worse_quality(self.corrections.quality(t_unix), self.forced_quality))
+            self._error_scale = self.corrections.error_scale(t_unix)
+            age = self.corrections.age_s(t_unix)
+            # GGA field 13: the age of the corrections in use; empty without any.
+            diff_age = "" if age is None or self.quality not in (
+                GgaFixQuality.RTK_FIXED, GgaFixQuality.RTK_FLOAT, GgaFixQuality.DGPS) else f"{age:.1f}"
         utc = dt.datetime.fromtimestamp(t_unix, tz=dt.timezone.utc)
         hhmmss = utc.strftime("%H%M%S") + f".{utc.microsecond // 10000:02d}"
         ddmmyy = utc.strftime("%d%m%y")
@@ -141,5 +234,5 @@ class GnssEmulator:
         if q in (GgaFixQuality.RTK_FIXED, GgaFixQuality.RTK_FLOAT):
             out += build_sentence(f"{talker}HDT,{heading:.3f},T")
         out += build_sentence(f"{talker}GGA,{hhmmss},{lat_s},{ns},{lon_s},{ew},{q},{p.sats:02d},{p.hdop:.2f},"
-                              f"{alt_msl:.4f},M,{p.geoid_separation_m:.3f},M,1.0,0001")
+                              f"{alt_msl:.4f},M,{p.geoid_separation_m:.3f},M,{diff_age},{'0001' if diff_age else ''}")
         return out

@@ -19,6 +19,7 @@ from rowpilot.protocol.keys import Signal
 from rowpilot.services.runtime.bus import Overflow
 from rowpilot.services.runtime.schedule import ticks
 from rowpilot.services.runtime.service import ServiceContext
+from rowpilot.sim import corrections
 from rowpilot.sim.ptys import PtyPort
 
 log = logging.getLogger(__name__)
@@ -62,6 +63,10 @@ async def apply_controls(ctx: ServiceContext, assembly) -> None:
             assembly.faults.driver_torque_nm = ctl.driver_torque_nm
         if ctl.speed_mps is not None:
             assembly.speed_cmd_mps = ctl.speed_mps
+        if ctl.caster is not None:
+            await corrections.set_caster_mode(assembly, ctl.caster)
+        if ctl.corrections_max_age_s is not None and hasattr(assembly, "set_corrections_max_age"):
+            assembly.set_corrections_max_age(ctl.corrections_max_age_s)
 
 
 async def publish_periodic(ctx: ServiceContext, assembly, devices: m.SimDevices) -> None:
@@ -79,7 +84,10 @@ async def publish_periodic(ctx: ServiceContext, assembly, devices: m.SimDevices)
 
 
 async def gnss_loop(ctx: ServiceContext, assembly, port: PtyPort) -> None:
-    """One epoch per receiver period on the UTC grid, written after the output latency."""
+    """One epoch per receiver period on the UTC grid, written after the output latency;
+    what the host writes back (RTCM) reaches the receiver, and with
+    ``caster_port`` the NTRIP caster emulator runs beside it (sim/corrections.py)."""
+    await corrections.start(ctx, assembly, port, asyncio.get_running_loop())
     period = assembly.gnss.period_s
     latency = assembly.gnss.params.latency_s
     t_epoch = math.floor(ctx.clock() / period) * period + period
