@@ -47,6 +47,7 @@ MAX_ROWS = 50
 MAX_ROW_LENGTH_M = 1000.0
 MAX_SPEED_KMH = 15.0  # the simulator's and the supervisor's limit
 MAX_TIMEOUT_S = 86400.0
+DEFAULT_WEB = "127.0.0.1:8080"
 
 
 def _bounded(kind: type, low: float, high: float, *, open_low: bool = False, unit: str = ""):
@@ -86,6 +87,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="fault injection: when row ROW (0 = the first) starts, the receiver reports GGA "
                              "quality QUALITY (e.g. 1 single, 5 float) for SECONDS, then RTK fixed again")
     parser.add_argument("--plain", action="store_true", help="log lines instead of the live dashboard")
+    parser.add_argument("--web", nargs="?", const=DEFAULT_WEB, default=None, metavar="HOST:PORT",
+                        help=f"serve the cab display (rowpilot web) during the demo at HOST:PORT (default {DEFAULT_WEB});"
+                             " prints its URL and a login token")
 
 
 class _Abort(Exception):
@@ -163,7 +167,23 @@ def _usage_problem(args: argparse.Namespace) -> str | None:
         problem = endpoint_problem(args.listen[0])  # a port the services can be told: not 0
         if problem:
             return f"--listen {args.listen[0]!r}: {problem}"
-    return _port_problem((args.listen or [DEFAULT_ROUTER_ENDPOINT])[0])
+    problem = _port_problem((args.listen or [DEFAULT_ROUTER_ENDPOINT])[0])
+    if problem is None and getattr(args, "web", None) is not None:
+        problem = _web_problem(args.web)
+    return problem
+
+
+def _web_problem(http: str) -> str | None:
+    """``--web HOST:PORT``: well formed, and the port free (0: any)."""
+    host, sep, port = http.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        return f"--web {http!r}: expected HOST:PORT, e.g. {DEFAULT_WEB}"
+    if int(port) == 0:
+        return None
+    problem = _port_problem(f"tcp/{host}:{port}")
+    if problem is None:
+        return None
+    return f"--web {http!r}: " + problem.split(": ", 1)[1].replace("another demo or router", "another web server")
 
 
 def _port_problem(endpoint: str) -> str | None:
@@ -335,6 +355,8 @@ async def _demo(args: argparse.Namespace, vehicle: str, scenario: DemoScenario,
             await _wait_alive(tokens, 30.0)
             for name in _services(scenario.kind):
                 await start(child(name, [name, "--config", str(cfg_file), "--log-level", "INFO"]))
+            if args.web is not None:
+                await _start_web(args.web, cfg_file, work, start, child)
             code = await _operate(args, bus, keys, scenario, state, sup, kills, stop, out, work)
             await sup.stop_all()
             for t in tasks:
@@ -348,6 +370,33 @@ async def _demo(args: argparse.Namespace, vehicle: str, scenario: DemoScenario,
             bus.close()
         await sup.stop_all()
     return code
+
+
+async def _start_web(http: str, cfg_file: Path, work: Path, start, child) -> None:
+    """``--web``: rowpilot web on the demo's vehicle, with a fresh login token
+    (its config readable by this user only); prints the URL and the token."""
+    import os
+    import secrets
+
+    token = secrets.token_urlsafe(12)
+    web_cfg = work / "web.toml"
+    fd = os.open(web_cfg, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(cfg_file.read_text() + f'\n[web]\nhttp = "{http}"\ntoken = "{token}"\n')
+    web = await start(child("web", ["web", "--config", str(web_cfg), "--log-level", "INFO"],
+                            stdout=asyncio.subprocess.PIPE, restart=False))
+    assert web.proc is not None and web.proc.stdout is not None
+    try:
+        async with asyncio.timeout(30.0):
+            line = (await web.proc.stdout.readline()).decode(errors="replace")
+    except TimeoutError:
+        line = ""
+    url = line.split()[2] if line.startswith("rowpilot web: ") else ""
+    if not url:
+        tail = (work / "logs" / "web.log").read_text(errors="replace").strip().splitlines()[-5:]
+        print("rowpilot demo: the web server did not start; its log ends:\n  " + "\n  ".join(tail), file=sys.stderr)
+        raise _Abort
+    print(f"web: {url}  (log in with the token {token})", flush=True)
 
 
 async def _wait_alive(tokens, timeout_s: float) -> None:
