@@ -67,8 +67,10 @@ class CasterEmulator:
         self._server: asyncio.Server | None = None
         self._bases = {m.name: BaseStation(m.station_id, m.lat_deg, m.lon_deg, m.height_m) for m in mountpoints}
         self._clients: set[asyncio.StreamWriter] = set()
+        self._handlers: set[asyncio.Task] = set()
         self._closing = asyncio.Event()
         self.sent: dict[str, list[bytes]] = {}  # every frame sent, per mountpoint (tests compare)
+        self.sent_at: dict[bytes, float] = {}  # monotonic time each distinct frame was first written
         self.record_sent = False
 
     # -- lifecycle --------------------------------------------------------------------
@@ -88,6 +90,9 @@ class CasterEmulator:
         for w in list(self._clients):
             w.close()
         self._clients.clear()
+        handlers = [t for t in self._handlers if t is not asyncio.current_task()]
+        if handlers:
+            await asyncio.wait(handlers, timeout=2.0)
 
     async def set_mode(self, mode: str) -> None:
         if mode not in MODES:
@@ -127,12 +132,17 @@ class CasterEmulator:
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self.stats.connections += 1
         self._clients.add(writer)
+        task = asyncio.current_task()
+        if task is not None:
+            self._handlers.add(task)
         try:
             await self._serve(reader, writer)
         except (ConnectionError, asyncio.IncompleteReadError, asyncio.LimitOverrunError, asyncio.TimeoutError):
             pass
         finally:
             self._clients.discard(writer)
+            if task is not None:
+                self._handlers.discard(task)
             writer.close()
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
@@ -220,7 +230,13 @@ class CasterEmulator:
             self.stats.frames_sent += len(frames)
             if self.record_sent:
                 self.sent.setdefault(mountpoint, []).extend(frames)
+                written = time.monotonic()
+                for f in frames:
+                    self.sent_at.setdefault(f, written)
             next_t += period
-            await asyncio.sleep(max(0.0, next_t - time.time()))
+            try:  # wakes at once when the caster stops
+                await asyncio.wait_for(self._closing.wait(), max(0.0, next_t - time.time()))
+            except asyncio.TimeoutError:
+                pass
         if self.mode == "stall":
             await self._closing.wait()

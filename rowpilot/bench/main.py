@@ -24,6 +24,7 @@ BENCHES = {
     "footprint": ("rowpilot.bench.footprint", "import time and RSS of each service"),
     "plan": ("rowpilot.bench.plan", "coverage planner on the benchmark shapes against the baseline, 100 ha timing"),
     "attack": ("rowpilot.bench.attack", "forged, replayed and malformed inputs against a simulated vehicle"),
+    "corrections": ("rowpilot.bench.corrections", "RTCM caster -> receiver port latency, reconnect after a caster restart"),
 }
 
 
