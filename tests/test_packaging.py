@@ -364,6 +364,15 @@ def test_wheel_holds_the_web_page(wheel):
         assert f"rowpilot/services/web/static/{name}" in names
 
 
+def test_wheel_holds_the_foxglove_schemas_and_their_licence(wheel):
+    names = set(wheel.namelist())
+    folder = REPO / "services" / "recorder" / "foxglove_schemas"
+    files = sorted(p.name for p in folder.iterdir() if p.is_file())
+    assert {"LocationFix.json", "GeoJSON.json", "FrameTransform.json", "README.md"} <= set(files)
+    for name in files:
+        assert f"rowpilot/services/recorder/foxglove_schemas/{name}" in names
+
+
 def test_wheel_metadata_declares_the_groups_and_the_command(wheel):
     dist_info = _dist_info(wheel)
     meta = email.parser.Parser().parsestr(wheel.read(dist_info + "METADATA").decode())

@@ -17,7 +17,6 @@ figures are printed and written to $ROWPILOT_SCREENSHOTS/web-lag.json.
 from __future__ import annotations
 
 import json
-import os
 import re
 import statistics
 import subprocess
@@ -29,25 +28,12 @@ import pytest
 
 from conftest import REPO, free_port, zenoh_config
 from rowpilot.protocol import messages as m
+from support.browser import CHROMIUM, CHROMIUM_ARGS, LAPTOP, TABLET, needs_chromium, shots_dir
 from support.web_vehicle import FakeVehicle
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
 PASSWORD = "cab-password-1"
-TABLET = {"width": 1280, "height": 800}
-LAPTOP = {"width": 1440, "height": 900}
 
-pytestmark = [pytest.mark.integration,
-              pytest.mark.skipif(not Path(CHROMIUM).exists() and not os.environ.get("CI"),
-                                 reason="no /usr/bin/chromium (apt-get install chromium); CI installs it")]
-
-
-def shots_dir(tmp_path_factory) -> Path:
-    out = os.environ.get("ROWPILOT_SCREENSHOTS")
-    path = Path(out) if out else tmp_path_factory.mktemp("screenshots")
-    path.mkdir(parents=True, exist_ok=True)
-    return path
+pytestmark = [pytest.mark.integration, needs_chromium]
 
 
 class Stack:

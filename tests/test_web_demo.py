@@ -9,22 +9,18 @@ tests/test_web_browser.py, whose synthetic vehicle gives deterministic figures.
 
 from __future__ import annotations
 
-import os
 import re
 import selectors
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
 from conftest import REPO, free_port
-from test_web_browser import CHROMIUM, CHROMIUM_ARGS, TABLET, shots_dir
+from support.browser import CHROMIUM, CHROMIUM_ARGS, TABLET, needs_chromium, shots_dir
 
-pytestmark = [pytest.mark.integration,
-              pytest.mark.skipif(not Path(CHROMIUM).exists() and not os.environ.get("CI"),
-                                 reason="no /usr/bin/chromium (apt-get install chromium); CI installs it")]
+pytestmark = [pytest.mark.integration, needs_chromium]
 
 
 def _read_until(proc: subprocess.Popen, pattern: str, timeout_s: float) -> re.Match:

@@ -15,7 +15,11 @@ A rowpilot recording (docs/recording.md) holds:
   receipt time at the recorder (one clock for the whole file, the one replay
   schedules on); ``sequence``: the index of the sample in the file (mod 2^32);
 - a metadata record ``"rowpilot"``: vehicle, key expression, rowpilot version,
-  start time.
+  start time;
+- derived channels for viewers (:meth:`RecordingWriter.add_derived`; the
+  recorder's Foxglove channels, services/recorder/foxglove.py): schema names
+  starting with ``foxglove.``, JSON with Foxglove's JSON schemas. The reader skips
+  them unless asked (``derived=True``), so replay and report see what was published.
 
 Durability: the mcap ``Writer`` buffers a chunk in memory. Here it writes into an
 in-memory sink that reaches the file only on :meth:`RecordingWriter.flush`, which
@@ -40,7 +44,7 @@ from typing import Generator
 import msgspec
 import zstandard
 from mcap.exceptions import McapError
-from mcap.records import Channel, Footer, Header, Message, Metadata
+from mcap.records import Channel, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
@@ -57,6 +61,8 @@ OPAQUE_ENCODING = "application/octet-stream"
 DEFAULT_CHUNK_SIZE = 256 * 1024
 _SEQUENCE_MOD = 2**32
 JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
+# Schemas of channels derived for viewers (not published on Zenoh).
+DERIVED_SCHEMA_PREFIX = "foxglove."
 
 # What a record cut short by a kill looks like to the stream reader.
 _TAIL_ERRORS = (McapError, struct.error, ValueError, EOFError, zstandard.ZstdError)
@@ -165,8 +171,11 @@ class RecordingWriter:
         self._writer = Writer(self._sink, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._channels: dict[str, int] = {}
         self._schemas: dict[type[msgspec.Struct], int] = {}
+        self._derived_channels: dict[str, int] = {}
+        self._derived_schemas: dict[str, int] = {}
         self._closed = False
         self.samples = 0
+        self.derived = 0
         self.payload_bytes = 0
         self._writer.start(profile="", library=f"rowpilot/{rowpilot_version()} {LIBRARY_IDENTIFIER}")
         self._writer.add_metadata(METADATA_NAME, recording_metadata(vehicle, keyexpr, start_time_s))
@@ -193,6 +202,23 @@ class RecordingWriter:
         )
         self.samples += 1
         self.payload_bytes += len(payload)
+
+    def add_derived(self, topic: str, schema_name: str, schema_data: bytes, payload: bytes, *,
+                    log_time_s: float, received_s: float) -> None:
+        """Append a message of a channel derived for viewers (JSON, JSON Schema
+        ``schema_data`` named ``schema_name``, e.g. ``foxglove.LocationFix``). It
+        counts apart from the samples (``derived``) and has its own sequence."""
+        channel = self._derived_channels.get(topic)
+        if channel is None:
+            schema_id = self._derived_schemas.get(schema_name)
+            if schema_id is None:
+                schema_id = self._derived_schemas[schema_name] = self._writer.register_schema(
+                    name=schema_name, encoding=SchemaEncoding.JSONSchema, data=schema_data)
+            channel = self._derived_channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding=MessageEncoding.JSON, schema_id=schema_id)
+        self._writer.add_message(channel_id=channel, log_time=to_ns(log_time_s), data=payload,
+                                 publish_time=to_ns(received_s), sequence=self.derived % _SEQUENCE_MOD)
+        self.derived += 1
 
     def flush(self) -> None:
         """Close the chunk in progress and hand everything to the OS (survives a kill)."""
@@ -248,11 +274,14 @@ class RecordingReader:
     from the start and reading stops at the first incomplete one. After
     iterating, ``complete`` says whether the footer was there and ``truncated``
     whether an incomplete tail was dropped. ``metadata`` is the ``rowpilot``
-    metadata record (read before the first message).
+    metadata record (read before the first message). ``derived``: also yield the
+    messages of derived channels (schema names starting ``foxglove.``), which are
+    not what was published and are skipped by default.
     """
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], *, derived: bool = False) -> None:
         self.path = Path(path)
+        self.derived = derived
         self.metadata: dict[str, str] = {}
         self.complete = False
         self.truncated = False
@@ -267,6 +296,8 @@ class RecordingReader:
 
     def _messages(self, reader: StreamReader) -> Generator[RecordedMessage, None, None]:
         topics: dict[int, str] = {}
+        derived_schemas: set[int] = set()
+        skipped: set[int] = set()
         started = False
         records = reader.records
         while True:
@@ -286,11 +317,18 @@ class RecordingReader:
                 return
             if isinstance(record, Header):
                 started = True
+            elif isinstance(record, Schema):
+                if record.name.startswith(DERIVED_SCHEMA_PREFIX):
+                    derived_schemas.add(record.id)
             elif isinstance(record, Channel):
                 topics[record.id] = record.topic
+                if record.schema_id in derived_schemas and not self.derived:
+                    skipped.add(record.id)
             elif isinstance(record, Metadata) and record.name == METADATA_NAME:
                 self.metadata = dict(record.metadata)
             elif isinstance(record, Message):
+                if record.channel_id in skipped:
+                    continue
                 topic = topics.get(record.channel_id)
                 if topic is None:
                     raise RecordingError(f"{self.path}: message on undeclared channel {record.channel_id}")

@@ -8,6 +8,9 @@ Every ``--flush-interval`` (0.5 s) the chunk in progress goes to the OS and is
 then fsynced from a worker thread, so a SIGKILL loses at most that interval and
 a power cut little more. SIGINT/SIGTERM write the queued samples and the footer.
 Delete samples are not recorded (rowpilot publishes none); they are counted.
+Beside the raw channels it writes Foxglove channels (a map fix with the GST
+covariance, the plan as GeoJSON, the frame transform in local metres:
+services/recorder/foxglove.py) unless ``--no-foxglove``.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from rowpilot.services.recorder import foxglove
 from rowpilot.services.recorder.mcapio import DEFAULT_CHUNK_SIZE, RecordingWriter
 from rowpilot.services.runtime.bus import Inbox, Overflow, Sample
 from rowpilot.services.runtime.errors import ConfigError
@@ -45,6 +49,7 @@ class RecordOptions:
     overwrite: bool = False
     flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S
     chunk_size: int = DEFAULT_CHUNK_SIZE
+    foxglove: bool = True  # derived Foxglove channels beside the raw ones
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -56,6 +61,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--flush-interval", type=float, default=DEFAULT_FLUSH_INTERVAL_S, metavar="S",
                         help=f"seconds between flushes to disk, at most {MAX_FLUSH_INTERVAL_S} "
                              f"(default {DEFAULT_FLUSH_INTERVAL_S})")
+    parser.add_argument("--no-foxglove", action="store_true",
+                        help="only the raw rowpilot channels (no foxglove.LocationFix / GeoJSON / FrameTransform)")
 
 
 def default_output(vehicle: str, now_s: float) -> Path:
@@ -74,7 +81,7 @@ def options_from_args(args: argparse.Namespace, vehicle: str, now_s: float) -> R
     if out.exists() and not args.force:
         raise ConfigError(f"{out} exists (use --force to overwrite it)")
     return RecordOptions(out=out, keyexpr=keyexpr, overwrite=args.force,
-                         flush_interval_s=args.flush_interval)
+                         flush_interval_s=args.flush_interval, foxglove=not getattr(args, "no_foxglove", False))
 
 
 def _check_keyexpr(keyexpr: str) -> None:
@@ -101,33 +108,42 @@ def run(args: argparse.Namespace) -> int:
 async def record(opts: RecordOptions, ctx: ServiceContext) -> None:
     """The recorder's main: runs until cancelled (a signal), then finishes the file."""
     inbox = ctx.bus.subscribe(opts.keyexpr, maxsize=INBOX_DEPTH, overflow=Overflow.DROP_NEWEST)
+    fox = foxglove.FoxgloveChannels() if opts.foxglove else None
     with RecordingWriter(opts.out, vehicle=ctx.config.id, keyexpr=opts.keyexpr, start_time_s=ctx.clock(),
                          chunk_size=opts.chunk_size, overwrite=opts.overwrite) as writer:
         log.info("recording %s into %s", opts.keyexpr, opts.out)
         try:
             async with asyncio.TaskGroup() as tg:
-                tg.create_task(_write_samples(inbox, writer, ctx), name="recorder-write")
+                tg.create_task(_write_samples(inbox, writer, ctx, fox), name="recorder-write")
                 tg.create_task(_flush_periodically(inbox, writer, ctx, opts.flush_interval_s),
                                name="recorder-flush")
         finally:
             # Stopping: what already arrived still goes into the file, before the footer.
             while (sample := inbox.get_nowait()) is not None:
-                _write(writer, sample, ctx)
+                _write(writer, sample, ctx, fox)
             log.info("%s: %d samples, %d payload bytes, %d dropped", opts.out, writer.samples,
                      writer.payload_bytes, inbox.dropped)
 
 
-async def _write_samples(inbox: Inbox[Sample], writer: RecordingWriter, ctx: ServiceContext) -> None:
+async def _write_samples(inbox: Inbox[Sample], writer: RecordingWriter, ctx: ServiceContext,
+                         fox: foxglove.FoxgloveChannels | None = None) -> None:
     async for sample in inbox:
-        _write(writer, sample, ctx)
+        _write(writer, sample, ctx, fox)
 
 
-def _write(writer: RecordingWriter, sample: Sample, ctx: ServiceContext) -> None:
+def _write(writer: RecordingWriter, sample: Sample, ctx: ServiceContext,
+           fox: foxglove.FoxgloveChannels | None = None) -> None:
     if sample.deleted:
         ctx.diag.count("deletes_skipped")
         return
     writer.add(sample.key, sample.payload, received_s=sample.received, hlc_s=sample.timestamp)
     ctx.diag.tick("samples", sample.received)
+    if fox is not None:
+        for d in fox.derive(sample.key, sample.payload):
+            writer.add_derived(d.topic, d.schema, foxglove.schema(d.schema), d.payload,
+                               log_time_s=sample.timestamp if sample.timestamp is not None else sample.received,
+                               received_s=sample.received)
+        ctx.diag.counters["foxglove_messages"] = fox.written
 
 
 async def _flush_periodically(inbox: Inbox[Sample], writer: RecordingWriter, ctx: ServiceContext,

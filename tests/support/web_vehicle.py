@@ -59,7 +59,7 @@ class FakeVehicle:
         self._queryable = s.declare_queryable(self.keys.key(Signal.SUPERVISOR_ENGAGE), self._on_query)
         self._pubs = {sig: s.declare_publisher(self.keys.key(sig)) for sig in (
             Signal.GNSS_FIX, Signal.NAV_STATE, Signal.NAV_PLAN, Signal.SUPERVISOR_MODE, Signal.STEER_COMMAND,
-            Signal.STEER_STATUS, Signal.NAV_STEER_REQUEST, Signal.SUPERVISOR_ALARM)}
+            Signal.STEER_STATUS, Signal.NAV_STEER_REQUEST, Signal.SUPERVISOR_ALARM, Signal.GNSS_HEADING)}
         self._thread = threading.Thread(target=self._run, name="fake-vehicle", daemon=True)
         self._thread.start()
         return self
@@ -100,7 +100,8 @@ class FakeVehicle:
 
     def plan(self) -> m.NavPlan:
         L = self.row_length_m
-        return m.NavPlan(stamp=time.time(), mission_id="web-test-2rows", segments=[
+        return m.NavPlan(stamp=time.time(), mission_id="web-test-2rows", origin_lat_deg=39.9, origin_lon_deg=116.3,
+                         segments=[
             m.PlanSegment(kind="row", row=0, points=[(0.0, 0.0), (0.0, L)]),
             m.PlanSegment(kind="turn", row=None, points=[(0.0, L), (1.5, L + 3.0), (3.0, L + 4.0), (4.5, L + 3.0),
                                                          (6.0, L)]),
@@ -133,6 +134,8 @@ class FakeVehicle:
                     stamp=now, lat_deg=39.9 + north / 111_000.0, lon_deg=116.3 + east / 85_000.0, alt_m=50.0,
                     quality=4, sats=17, hdop=0.8, east_m=east, north_m=north, up_m=0.0, speed_mps=self.speed_mps,
                     course_deg=heading, diff_age_s=1.0, sigma_east_m=0.01, sigma_north_m=0.012, sigma_up_m=0.02))
+                self._put(Signal.GNSS_HEADING, m.GnssHeading(stamp=now, heading_deg=heading, quality=4,
+                                                             baseline_m=1.2, source="HDT"))
                 self._put(Signal.NAV_STEER_REQUEST, m.SteerRequest(stamp=now, angle_deg=-20.0 * xte,
                                                                    rate_radps=0.4))
                 self._put(Signal.NAV_STATE, m.NavState(
