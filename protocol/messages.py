@@ -47,6 +47,9 @@ class Mode(str, enum.Enum):
 class VehicleKind(str, enum.Enum):
     WHEELED = "wheeled"
     TRACKED = "tracked"
+    # A steer-ready tractor: its own steering controller takes ISO 11783-7 curvature
+    # commands over ISOBUS (docs/isobus.md).
+    ISOBUS = "isobus"
 
 
 class ValveDirection(str, enum.Enum):
@@ -352,7 +355,9 @@ class SteerCommand(Message, frozen=True, kw_only=True):
     Wheeled: ``target_angle_deg`` is the right-front-wheel set-point the ECU
     closes on (after Ackermann conversion), ``rate_radps`` its angular speed.
     Tracked: ``valve_direction``/``valve_flow_pct`` drive the clutch cylinders and
-    ``target_angle_deg`` is the desired heading change.
+    ``target_angle_deg`` is the desired heading change. ISOBUS: ``curvature_1pm``
+    (1/m, positive left) is the commanded curvature and ``target_angle_deg`` the
+    bicycle angle it means (docs/isobus.md).
     """
 
     kind: VehicleKind
@@ -362,6 +367,7 @@ class SteerCommand(Message, frozen=True, kw_only=True):
     target_heading_deg: Heading | None = None
     valve_direction: ValveDirection | None = None
     valve_flow_pct: Percent | None = None
+    curvature_1pm: Annotated[float, msgspec.Meta(ge=-10.0, le=10.0)] | None = None  # ISOBUS, + left
     seq: NonNegativeInt = 0
     # Actuator faults the steering service has latched ("stuck", "runaway"): the
     # supervisor trips on a non-empty list.
@@ -386,6 +392,13 @@ class SteerStatus(Message, frozen=True, kw_only=True):
     air_pressure_mpa: NonNegative | None = None
     valve_direction: ValveDirection | None = None
     valve_flow_pct: Percent | None = None
+    # ISOBUS (the steering controller's Guidance Machine Info, docs/isobus.md): the
+    # estimated curvature (1/m, + left), whether it can execute commands, its limit
+    # status and its exit/reason code by name ("operator_override", ...).
+    curvature_1pm: float | None = None
+    machine_ready: bool | None = None
+    limit_status: str | None = None
+    exit_reason: str | None = None
     counter: NonNegativeInt | None = None
     alarm: str = ""
     nonce: Nonce | None = None  # the bridge's grant challenge (protocol/grant.py)

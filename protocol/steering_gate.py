@@ -83,6 +83,8 @@ __all__ = [
 ]
 
 DEFAULT_COMMAND_TIMEOUT_S: Final = 0.1
+ISOBUS_CURVATURE_MAX_1PM: Final = 8.0
+"""|curvature_1pm| an ISOBUS command may carry: inside the GSC's -8.032..8.03175 1/m."""
 
 MANUAL_HOST_COMMAND: Final = HostCommand(EcuMode.MANUAL, 0.0, RATE_CODE_MIN)
 """What a manual 0x005 carries. The ECU reads nothing but Data[0] of a manual frame
@@ -272,6 +274,14 @@ def command_problem(command: SteerCommand) -> str | None:
             return f"target_angle_deg {command.target_angle_deg:+.1f} outside the ECU's +-40 deg"
         if command.rate_radps is None:
             return "rate_radps missing (the ECU needs an angular speed)"
+        return None
+    if command.kind is VehicleKind.ISOBUS:
+        # The wire carries -8032..8031.75 km^-1 (protocol/isobus_guidance.py): any
+        # curvature a tractor can drive is far inside; a missing one is no command.
+        if command.curvature_1pm is None:
+            return "curvature_1pm missing (the steering controller takes a curvature)"
+        if not -ISOBUS_CURVATURE_MAX_1PM <= command.curvature_1pm <= ISOBUS_CURVATURE_MAX_1PM:
+            return f"curvature_1pm {command.curvature_1pm:+.3f} outside the wire's +-{ISOBUS_CURVATURE_MAX_1PM} 1/m"
         return None
     if (command.valve_direction is None) != (command.valve_flow_pct is None):
         return "valve_direction and valve_flow_pct must come together"

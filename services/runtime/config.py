@@ -178,6 +178,55 @@ class SerialSteeringConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=Tr
     realtime_priority: Annotated[int, Meta(ge=0, le=99, description="0 = normal scheduling, else SCHED_FIFO")] = 0
 
 
+class IsobusConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """``rowpilot bridge-isobus`` (docs/isobus.md): ISO 11783-7 guidance to a
+    steer-ready tractor's steering controller over python-can.
+
+    ``address``: the bridge's source address (0x1C = 28, where AgOpenGPS and the
+    PVED-CL's ISO mapping put the navigation controller); ``steering_address``:
+    the steering controller's (0x13 = 19, the PVED-CL's), 255 = send the GSC to
+    the global address and take GMI from any source. ``name_*``: the bridge's
+    ISO NAME (ISO 11783-5); with ``self_configurable`` false the bridge keeps
+    ``address`` or, losing it to a lower NAME, sends nothing at all.
+    ``rate_hz``: GSC rate (ISO 11783-7: every 100 ms; the PVED-CL accepts faster).
+    ``machine_timeout_s``: no GMI this long is a lost machine (trip, latched).
+    """
+
+    interface: Annotated[str, Meta(pattern=_NON_BLANK, description="a python-can interface name")] = "socketcan"
+    channel: Annotated[str, Meta(pattern=_NON_BLANK, description="a non-empty channel")] = "can1"
+    bitrate: Annotated[int, Meta(ge=10_000, le=1_000_000, description="10 kbit/s to 1 Mbit/s")] = 250_000
+    log_file: str = ""
+    address: Annotated[int, Meta(ge=0, le=253, description="a J1939 unicast address")] = 0x1C
+    steering_address: Annotated[int, Meta(ge=0, le=255, description="a J1939 address, 255 = global")] = 0x13
+    name_identity: Annotated[int, Meta(ge=0, le=2**21 - 1)] = 0x0A0F1
+    name_manufacturer: Annotated[int, Meta(ge=0, le=2047)] = 0
+    name_function_instance: Annotated[int, Meta(ge=0, le=31)] = 0
+    name_ecu_instance: Annotated[int, Meta(ge=0, le=7)] = 0
+    self_configurable: bool = False
+    rate_hz: Annotated[float, Meta(ge=10.0, le=50.0, description="ISO 11783-7: at least every 100 ms")] = 10.0
+    command_timeout_s: Annotated[float, Meta(ge=0.02, le=COMMAND_TIMEOUT_MAX_S)] = 0.1
+    machine_timeout_s: Annotated[float, Meta(ge=0.1, le=STEERING_LINK_TIMEOUT_S * 2.5)] = 0.3
+    reconnect_initial_s: Annotated[float, Meta(ge=0.01, le=10.0)] = 0.1
+    reconnect_max_s: Annotated[float, Meta(ge=0.01, le=60.0)] = 2.0
+    slcan_sleep_after_open_s: Annotated[float, Meta(ge=0.0, le=5.0)] = 0.0
+    realtime_priority: Annotated[int, Meta(ge=0, le=99, description="0 = normal scheduling, else SCHED_FIFO")] = 0
+
+    def __post_init__(self) -> None:
+        if self.steering_address == self.address:
+            raise InvalidValue("steering_address", self.steering_address, "another address than isobus.address")
+
+
+class CurvatureConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """The steer-ready tractor's limits, for the steering service's curvature path
+    (docs/isobus.md): ``max_1pm`` the largest curvature commanded (1/m, either way;
+    0.2 = a 5 m radius), ``rate_1pms`` how fast the command may change (1/m per s).
+    The bicycle geometry (``[wheeled] wheelbase_m``) turns the navigator's angle
+    into a curvature."""
+
+    max_1pm: Annotated[float, Meta(gt=0.0, le=1.0, description="1/m; 0.2 is a 5 m radius")] = 0.2
+    rate_1pms: Annotated[float, Meta(gt=0.0, le=5.0, description="1/m per second")] = 0.15
+
+
 class NavigatorConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
     """Navigator (docs/navigation.md). ``controller``: a name in
     services.navigator.controllers.CONTROLLERS; ``mission``: a mission file.
@@ -386,6 +435,8 @@ class VehicleConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_
     compass: CompassConfig = CompassConfig()
     can: CanConfig = CanConfig()
     serial_steering: SerialSteeringConfig = SerialSteeringConfig()
+    isobus: IsobusConfig = IsobusConfig()
+    curvature: CurvatureConfig = CurvatureConfig()
     navigator: NavigatorConfig = NavigatorConfig()
     steering: SteeringConfig = SteeringConfig()
     supervisor: SupervisorConfig = SupervisorConfig()

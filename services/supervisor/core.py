@@ -119,6 +119,7 @@ DEFAULT_REQUIRED_SERVICES: Final[Mapping[VehicleKind, tuple[str, ...]]] = Mappin
     {
         VehicleKind.WHEELED: ("gnss", "navigator", "steering", "bridge-can"),
         VehicleKind.TRACKED: ("gnss", "compass", "navigator", "steering", "bridge-serial"),
+        VehicleKind.ISOBUS: ("gnss", "navigator", "steering", "bridge-isobus"),
     }
 )
 
