@@ -42,11 +42,14 @@ x-service: &service
   environment:
     PYTHONUNBUFFERED: "1"
 
+# Docker runs the first check one interval after the start (Docker 20.10 has no
+# start_interval), and a service waiting on service_healthy starts only then:
+# 3 s keeps "up" to engaged near 30 s; a check costs about 0.13 s of CPU.
 x-health: &health
-  interval: 10s
+  interval: 3s
   timeout: 8s
   retries: 3
-  start_period: 20s
+  start_period: 30s
 
 x-after-router: &after-router
   router:
@@ -89,6 +92,9 @@ services:
       --zenoh-config /opt/rowpilot/deploy/zenoh/clients/sim.json5
       --connect tcp/router:7447
       --device-dir /run/rowpilot/devices
+      --origin ${ROWPILOT_ORIGIN:-39.9,116.3,50}
+      --speed-kmh ${ROWPILOT_SPEED_KMH:-2}
+      --hold-until-up
     volumes:
       - devices:/run/rowpilot/devices
       - ptys:/dev/pts
@@ -109,6 +115,7 @@ services:
       --zenoh-config /opt/rowpilot/deploy/zenoh/clients/gnss.json5
       --connect tcp/router:7447
       --port /run/rowpilot/devices/gnss
+      --origin ${ROWPILOT_ORIGIN:-39.9,116.3,50}
     volumes:
       - devices:/run/rowpilot/devices:ro
       - ptys:/dev/pts

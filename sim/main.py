@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import logging
 import math
 from pathlib import Path
@@ -25,7 +26,7 @@ from rowpilot.services.runtime.errors import ConfigError
 from rowpilot.services.runtime.service import EXIT_CONFIG, ServiceContext, resolve_config, run_service, setup_logging
 from rowpilot.sim.assembly import SimSettings, TrackedAssembly
 from rowpilot.sim.ptys import PtyPort
-from rowpilot.sim.realtime import MAX_CATCH_UP_S, announce, apply_controls, gnss_loop, publish_periodic
+from rowpilot.sim.realtime import MAX_CATCH_UP_S, announce, apply_controls, drive_when_up, gnss_loop, publish_periodic
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +41,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="start pose of the control point in the local frame (m, m, deg)")
     parser.add_argument("--terrain-slope-deg", type=float, default=0.0, help="rolling terrain amplitude")
     parser.add_argument("--no-noise", action="store_true", help="ideal sensors and plant")
+    parser.add_argument("--origin", metavar="LAT,LON[,ALT]", default=None,
+                        help="local frame origin in deg, deg, m (overrides the config's gnss.origin_*; "
+                             "default 39.9,116.3, the demo's)")
+    parser.add_argument("--hold-until-up", action="store_true",
+                        help="stand at the start until every service of the config's [launch] services is up "
+                             "(its health token), then drive off")
     parser.add_argument("--ntrip-caster", type=int, default=0, metavar="PORT",
                         help="run the NTRIP caster emulator on 127.0.0.1:PORT (mountpoint SIM, RTCM 1005 + MSM4 "
                              "at 1 Hz); the receiver then holds RTK fixed only with fresh corrections")
@@ -59,6 +66,15 @@ def _settings(cfg: VehicleConfig, args: argparse.Namespace) -> SimSettings:
     if not 0.0 <= args.speed_kmh <= 15.0:
         raise ConfigError(f"--speed-kmh {args.speed_kmh}: must be within 0..15 km/h")
     g = cfg.gnss
+    if args.origin:
+        try:
+            parts = [float(v) for v in args.origin.split(",")]
+        except ValueError:
+            parts = []
+        if len(parts) not in (2, 3):
+            raise ConfigError(f"--origin {args.origin!r}: expected LAT,LON or LAT,LON,ALT (deg, deg, m)")
+        g = replace_section(g, source="--origin", **dict(zip(("origin_lat_deg", "origin_lon_deg", "origin_alt_m"),
+                                                            parts)))
     if not 0 <= args.ntrip_caster <= 65535:
         raise ConfigError(f"--ntrip-caster {args.ntrip_caster}: a TCP port, 1..65535 (0: none)")
     if not 0.5 <= args.corrections_max_age <= 60.0:
@@ -84,11 +100,16 @@ def run(args: argparse.Namespace) -> int:
         setup_logging(args.log_level)
         log.error("%s", err)
         return EXIT_CONFIG
+    hold = tuple(cfg.launch.services) if args.hold_until_up else ()
+    if args.hold_until_up and not hold:
+        setup_logging(args.log_level)
+        log.error("--hold-until-up: the vehicle config names no [launch] services to wait for")
+        return EXIT_CONFIG
     if settings.kind is VehicleKind.WHEELED:
         from rowpilot.sim.wheeled_realtime import run_wheeled
 
-        return run_service("sim", args, lambda ctx: run_wheeled(ctx, settings, args.device_dir), config=cfg)
-    return run_service("sim", args, lambda ctx: run_tracked(ctx, settings, args.device_dir), config=cfg)
+        return run_service("sim", args, lambda ctx: run_wheeled(ctx, settings, args.device_dir, hold), config=cfg)
+    return run_service("sim", args, lambda ctx: run_tracked(ctx, settings, args.device_dir, hold), config=cfg)
 
 
 async def plant_loop(ctx: ServiceContext, assembly, steering: PtyPort, compass: PtyPort) -> None:
@@ -107,8 +128,12 @@ async def plant_loop(ctx: ServiceContext, assembly, steering: PtyPort, compass: 
         await asyncio.sleep(max(0.0, t_sim - ctx.clock()))
 
 
-async def run_tracked(ctx: ServiceContext, settings: SimSettings, device_dir: Path | None) -> None:
+async def run_tracked(ctx: ServiceContext, settings: SimSettings, device_dir: Path | None,
+                      hold: tuple[str, ...] = ()) -> None:
     assembly = TrackedAssembly(settings)
+    if hold:  # standing until the services are up (drive_when_up)
+        assembly.speed_cmd_mps = 0.0
+        assembly.state = dataclasses.replace(assembly.state, speed_mps=0.0, drive_speed_mps=0.0)
     loop = asyncio.get_running_loop()
     gnss = PtyPort("gnss", "nmea", device_dir)
     compass = PtyPort("compass", "tcm", device_dir)
@@ -124,6 +149,8 @@ async def run_tracked(ctx: ServiceContext, settings: SimSettings, device_dir: Pa
             tg.create_task(gnss_loop(ctx, assembly, gnss))
             tg.create_task(publish_periodic(ctx, assembly, devices))
             tg.create_task(apply_controls(ctx, assembly))
+            if hold:
+                tg.create_task(drive_when_up(ctx, assembly, hold, settings.speed_mps))
     finally:
         for port in (gnss, compass, steering):
             port.close(loop)

@@ -99,3 +99,21 @@ async def gnss_loop(ctx: ServiceContext, assembly, port: PtyPort) -> None:
         if ctx.clock() - t_epoch > MAX_CATCH_UP_S:
             t_epoch = math.floor(ctx.clock() / period) * period + period
             ctx.diag.count("gnss_epochs_skipped")
+
+
+async def drive_when_up(ctx: ServiceContext, assembly, services: tuple[str, ...], speed_mps: float) -> None:
+    """The simulated driver keeps the vehicle standing at its start pose until every
+    one of ``services`` holds its liveliness token (health/<service>), then drives
+    off at ``speed_mps``, once: an operator can then engage at the row's start
+    however long the stack took to come up (a compose stack starts service after
+    service, each waiting on the previous one's healthcheck)."""
+    wanted = set(services)
+    changes = ctx.bus.subscribe_liveliness(ctx.keys.health_all())
+    alive: set[str] = set()
+    log.info("sim: standing at the start until %s are up", ", ".join(sorted(wanted)))
+    async for change in changes:
+        (alive.add if change.alive else alive.discard)(change.key.rsplit("/", 1)[-1])
+        if wanted <= alive:
+            break
+    assembly.speed_cmd_mps = speed_mps
+    log.info("sim: every service is up: driving off at %.2f km/h", speed_mps * 3.6)

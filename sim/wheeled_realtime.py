@@ -11,7 +11,7 @@ from pathlib import Path
 
 from rowpilot.services.runtime.service import ServiceContext
 from rowpilot.sim.assembly import SimSettings, WheeledAssembly
-from rowpilot.sim.realtime import MAX_CATCH_UP_S, announce, apply_controls, gnss_loop, publish_periodic
+from rowpilot.sim.realtime import MAX_CATCH_UP_S, announce, apply_controls, drive_when_up, gnss_loop, publish_periodic
 from rowpilot.sim.ptys import PtyPort
 from rowpilot.sim.slcan_adapter import SlcanPtyAdapter
 
@@ -49,9 +49,12 @@ async def _ecu_loop(ctx: ServiceContext, assembly: WheeledAssembly, adapter: Slc
         await asyncio.sleep(max(0.0, min(t_sim - ctx.clock(), 0.002)))
 
 
-async def run_wheeled(ctx: ServiceContext, settings: SimSettings, device_dir: Path | None) -> None:
+async def run_wheeled(ctx: ServiceContext, settings: SimSettings, device_dir: Path | None,
+                      hold: tuple[str, ...] = ()) -> None:
     geometry = ctx.config.wheeled
     assembly = WheeledAssembly(settings, geometry.wheelbase_m, geometry.kingpin_track_m)
+    if hold:  # standing until the services are up (drive_when_up)
+        assembly.speed_cmd_mps = 0.0
     loop = asyncio.get_running_loop()
     gnss = PtyPort("gnss", "nmea", device_dir)
     compass = PtyPort("compass", "tcm", device_dir)
@@ -70,6 +73,8 @@ async def run_wheeled(ctx: ServiceContext, settings: SimSettings, device_dir: Pa
             tg.create_task(gnss_loop(ctx, assembly, gnss))
             tg.create_task(publish_periodic(ctx, assembly, devices))
             tg.create_task(apply_controls(ctx, assembly))
+            if hold:
+                tg.create_task(drive_when_up(ctx, assembly, hold, settings.speed_mps))
     finally:
         adapter.close()
         for port in (gnss, compass):
