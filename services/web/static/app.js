@@ -27,6 +27,17 @@
     xteText: "", lag: [], lagParts: [],
   };
 
+  // DOM writes only when something changed: a page redraws 10 times a second.
+  function setText(el, text) { if (el.textContent !== text) el.textContent = text; }
+  function setClass(el, cls) { if (el.className !== cls) el.className = cls; }
+  const shown = {};
+  function changed(what, value) {
+    const key = JSON.stringify(value);
+    if (shown[what] === key) return false;
+    shown[what] = key;
+    return true;
+  }
+
   function wallNow() { return (performance.timeOrigin + performance.now()) / 1000; }
   function fmt(v, digits, unit) { return v === null || v === undefined ? "–" : v.toFixed(digits) + (unit || ""); }
 
@@ -51,7 +62,7 @@
         if (i === 0) cls = n === 0 ? "on-g" : "";
         else if ((xte > 0 && i > 0 && i <= n) || (xte < 0 && i < 0 && -i <= n)) cls = colour;
       }
-      led.className = "led" + (i === 0 ? " center" : "") + (cls ? " " + cls : "");
+      setClass(led, "led" + (i === 0 ? " center" : "") + (cls ? " " + cls : ""));
     });
   }
 
@@ -59,8 +70,14 @@
   const map = $("map");
   const mctx = map.getContext("2d");
 
+  const boxes = new Map();
+  const observer = new ResizeObserver((entries) => {
+    for (const e of entries) boxes.set(e.target, { width: e.contentRect.width, height: e.contentRect.height });
+    redraw();
+  });
   function resizeCanvas(c) {
-    const r = c.getBoundingClientRect();
+    if (!boxes.has(c)) { observer.observe(c); boxes.set(c, c.getBoundingClientRect()); }
+    const r = boxes.get(c);
     const dpr = window.devicePixelRatio || 1;
     const w = Math.max(1, Math.round(r.width * dpr)), h = Math.max(1, Math.round(r.height * dpr));
     if (c.width !== w || c.height !== h) { c.width = w; c.height = h; }
@@ -114,7 +131,7 @@
       const [, y] = toScreen(0, n, W, H); ctx.moveTo(0, y); ctx.lineTo(W, y);
     }
     ctx.stroke();
-    $("scale").textContent = `grid ${step} m · N ↑`;
+    setText($("scale"), `grid ${step} m · N ↑`);
     // Implement swath along the driven track.
     const outline = st && st.outline;
     const implW = outline ? outline.implement_width_m : 0;
@@ -151,8 +168,8 @@
       probe.vehicleWorld = [pose.east_m, pose.north_m];
       probe.vehicleScreen = toScreen(pose.east_m, pose.north_m, W, H);
     }
-    $("map-note").textContent = app.plan ? `${app.plan.mission_id} · ${app.plan.segments.length} segments`
-      : "no plan yet (nav/plan)";
+    setText($("map-note"), app.plan ? `${app.plan.mission_id} · ${app.plan.segments.length} segments`
+      : "no plan yet (nav/plan)");
   }
 
   function polyline(ctx, pts, W, H) {
@@ -306,7 +323,7 @@
         : `UNREACHABLE: ${st.vehicle}: nothing for ${st.silence_s.toFixed(0)} s`;
     }
     banner.hidden = !text;
-    banner.textContent = text;
+    setText(banner, text);
     banner.classList.toggle("warn", warn);
     document.body.classList.toggle("stale", !app.wsOpen || !!(st && !st.reachable) || !!(srv && !srv.connected));
 
@@ -329,38 +346,39 @@
       });
       if (st) picker.value = st.vehicle;
     }
-    $("vehicle-name").textContent = st ? st.vehicle : "–";
+    setText($("vehicle-name"), st ? st.vehicle : "–");
     const mode = $("mode");
-    mode.textContent = st && st.mode ? st.mode.toUpperCase() : "–";
-    mode.className = "mode " + (st && st.mode ? "mode-" + st.mode : "mode-unknown");
-    $("mode-reason").textContent = st && st.mode_reason ? st.mode_reason : "";
+    setText(mode, st && st.mode ? st.mode.toUpperCase() : "–");
+    setClass(mode, "mode " + (st && st.mode ? "mode-" + st.mode : "mode-unknown"));
+    setText($("mode-reason"), st && st.mode_reason ? st.mode_reason : "");
     $("mode-reason").title = $("mode-reason").textContent;
 
     const nav = st && st.nav;
     const xte = nav ? nav.xte_m : null;
     drawLightbar(xte);
     const xteText = xte === null ? "–" : `${xte >= 0 ? "+" : "−"}${Math.abs(xte * 100).toFixed(1)} cm`;
-    $("xte").textContent = xteText;
+    setText($("xte"), xteText);
     probe.xteText = xteText;
-    $("xte").className = "xte " + (xte === null ? "" : Math.abs(xte) < 0.05 ? "q-good" : Math.abs(xte) < 0.15 ? "q-warn" : "q-bad");
-    $("xte-side").textContent = xte === null ? "cross-track error" :
-      Math.abs(xte) < 0.005 ? "on the line" : xte > 0 ? "left of the line · steer right" : "right of the line · steer left";
-    $("speed").textContent = st && st.speed_mps !== null ? `${(st.speed_mps * 3.6).toFixed(1)} km/h` : "–";
-    $("where").textContent = nav ? (nav.segment_kind === "row" && nav.row !== null ? `row ${nav.row}` : (nav.segment_kind || "–"))
-      + ` · seg ${nav.segment}` : "–";
-    $("progress").textContent = nav ? `${(nav.progress * 100).toFixed(1)} %` + (nav.done ? " done" : "") : "–";
-    $("herr").textContent = nav ? `${nav.heading_error_deg.toFixed(1)}°` : "–";
-    $("nav-note").textContent = nav && !nav.ready ? `navigator not ready: ${nav.reason}` : "";
+    setClass($("xte"), "xte " + (xte === null ? "" : Math.abs(xte) < 0.05 ? "q-good" : Math.abs(xte) < 0.15 ? "q-warn" : "q-bad"));
+    setText($("xte-side"), xte === null ? "cross-track error" :
+      Math.abs(xte) < 0.005 ? "on the line" : xte > 0 ? "left of the line · steer right" : "right of the line · steer left");
+    setText($("speed"), st && st.speed_mps !== null ? `${(st.speed_mps * 3.6).toFixed(1)} km/h` : "–");
+    setText($("where"), nav ? (nav.segment_kind === "row" && nav.row !== null ? `row ${nav.row}` : (nav.segment_kind || "–"))
+      + ` · seg ${nav.segment}` : "–");
+    setText($("progress"), nav ? `${(nav.progress * 100).toFixed(1)} %` + (nav.done ? " done" : "") : "–");
+    setText($("herr"), nav ? `${nav.heading_error_deg.toFixed(1)}°` : "–");
+    setText($("nav-note"), nav && !nav.ready ? `navigator not ready: ${nav.reason}` : "");
     const g = st && st.gnss;
     const gq = $("gnss-q");
-    gq.textContent = g ? `${g.quality_name} (${g.quality})` : "–";
-    gq.className = "value " + (g ? qualityClass(g.quality) : "");
-    $("gnss-sats").textContent = g ? `${g.sats} · ${g.diff_age_s === null ? "–" : g.diff_age_s.toFixed(1) + " s"}` : "–";
+    setText(gq, g ? `${g.quality_name} (${g.quality})` : "–");
+    setClass(gq, "value " + (g ? qualityClass(g.quality) : ""));
+    setText($("gnss-sats"), g ? `${g.sats} · ${g.diff_age_s === null ? "–" : g.diff_age_s.toFixed(1) + " s"}` : "–");
 
-    // Alarms.
+    // Alarms, services and events: rebuilt only when they changed.
     const al = $("alarms");
-    al.innerHTML = "";
     const alarms = st ? st.alarms : [];
+    if (changed("alarms", alarms)) {
+    al.innerHTML = "";
     if (!alarms.length) al.innerHTML = '<li class="none">none</li>';
     for (const a of alarms) {
       const li = document.createElement("li");
@@ -368,31 +386,34 @@
       li.textContent = `${a.state} ${a.code}: ${a.message}`;
       al.appendChild(li);
     }
-    // Services.
+    }
     const sv = $("services");
+    const services = st ? st.services.map((x) => ({ name: x.name, alive: x.alive, status: x.status })) : [];
+    if (changed("services", services)) {
     sv.innerHTML = "";
-    const services = st ? st.services : [];
     if (!services.length) sv.innerHTML = '<li class="none">none seen</li>';
     for (const s of services) {
       const li = document.createElement("li");
       li.className = s.alive ? "alive" : "dead";
       li.textContent = `${s.alive ? "✔" : "✘"} ${s.name}` + (s.status && s.status !== "ok" ? ` (${s.status})` : "");
-      li.title = s.diag_age_s === null ? "no diagnostics" : `diag ${s.diag_age_s.toFixed(1)} s ago`;
       sv.appendChild(li);
     }
-    // Events.
+    }
     const ev = $("events");
-    ev.innerHTML = "";
-    for (const e of (st ? st.events : []).slice(0, 6)) {
-      const li = document.createElement("li");
-      li.textContent = `${e.source}: ${e.text}`;
-      ev.appendChild(li);
+    const events = (st ? st.events : []).slice(0, 6).map((e) => `${e.source}: ${e.text}`);
+    if (changed("events", events)) {
+      ev.innerHTML = "";
+      for (const text of events) {
+        const li = document.createElement("li");
+        li.textContent = text;
+        ev.appendChild(li);
+      }
     }
     // Steering now.
     const sd = st && st.steer;
-    $("steer-title").textContent = sd && sd.what === "heading" ? "heading: target vs measured (30 s)"
-      : "wheel angle: command vs measured (30 s)";
-    $("steer-now").textContent = sd ? ` now ${fmt(sd.commanded_deg, 1, "°")} / ${fmt(sd.measured_deg, 1, "°")}` : "";
+    setText($("steer-title"), sd && sd.what === "heading" ? "heading: target vs measured (30 s)"
+      : "wheel angle: command vs measured (30 s)");
+    setText($("steer-now"), sd ? ` now ${fmt(sd.commanded_deg, 1, "°")} / ${fmt(sd.measured_deg, 1, "°")}` : "");
 
     // Controls.
     if (ctl) {
@@ -402,20 +423,20 @@
         b.disabled = !c.enabled;
         b.title = c.reason || "";
       }
-      $("control-reason").textContent = !ctl.engage.enabled && ctl.engage.reason !== "in auto" ? ctl.engage.reason
-        : !ctl.disengage.enabled && ctl.disengage.reason !== "in manual" ? ctl.disengage.reason : "";
+      setText($("control-reason"), !ctl.engage.enabled && ctl.engage.reason !== "in auto" ? ctl.engage.reason
+        : !ctl.disengage.enabled && ctl.disengage.reason !== "in manual" ? ctl.disengage.reason : "");
       if (ctl.last && !app.localReply) showReply(ctl.last);
       const ls = $("login-state");
-      ls.textContent = !ctl.login_configured ? "view only" : ctl.logged_in ? "logged in" : "viewing";
+      setText(ls, !ctl.login_configured ? "view only" : ctl.logged_in ? "logged in" : "viewing");
       ls.classList.toggle("in", ctl.logged_in);
       $("login-form").hidden = !ctl.login_configured || ctl.logged_in;
       $("logout").hidden = !ctl.logged_in;
     }
     const pg = app.msg && app.msg.page;
     const lag = probe.lag.length ? median(probe.lag.slice(-50)) : null;
-    $("footer").textContent = `pages ${srv ? srv.pages : "–"} · received ${probe.states}` +
+    setText($("footer"), `pages ${srv ? srv.pages : "–"} · received ${probe.states}` +
       (pg ? ` · skipped ${pg.skipped}` : "") + (lag === null ? "" : ` · lag ${(lag * 1000).toFixed(0)} ms`) +
-      (st && st.decode_errors ? ` · decode errors ${st.decode_errors}` : "");
+      (st && st.decode_errors ? ` · decode errors ${st.decode_errors}` : ""));
   }
 
   function median(a) { const s = [...a].sort((x, y) => x - y); return s[Math.floor(s.length / 2)]; }
@@ -534,19 +555,19 @@
     const secret = $("secret").value;
     const { status, doc } = await post("/api/login", { secret });
     $("secret").value = "";
-    if (status === 200) { $("reply").textContent = "logged in"; $("reply").className = "reply ok"; reconnect(); }
+    if (status === 200) { setText($("reply"), "logged in"); $("reply").className = "reply ok"; reconnect(); }
     else { $("reply").textContent = `login failed: ${doc.error || status}`; $("reply").className = "reply refused"; }
   });
   $("logout").addEventListener("click", async () => { await post("/api/logout", {}); reconnect(); });
 
   async function act(action) {
     if (!app.state) return;
-    $("reply").textContent = `${action}: waiting for the supervisor…`;
+    setText($("reply"), `${action}: waiting for the supervisor…`);
     $("reply").className = "reply";
     app.localReply = true;
     const { status, doc } = await post("/api/action", { action, vehicle: app.state.vehicle });
     if (status === 200) showReply(doc);
-    else { $("reply").textContent = `${action}: ${doc.error || "HTTP " + status}`; $("reply").className = "reply refused"; }
+    else { setText($("reply"), `${action}: ${doc.error || "HTTP " + status}`); $("reply").className = "reply refused"; }
     setTimeout(() => { app.localReply = false; }, 3000);
   }
   $("engage").addEventListener("click", () => act("engage"));
@@ -558,7 +579,7 @@
     if (info.view_login && !info.logged_in) {
       $("login-form").hidden = false;
       $("banner").hidden = false;
-      $("banner").textContent = "log in to view this vehicle";
+      setText($("banner"), "log in to view this vehicle");
       $("banner").classList.add("warn");
       $("login-form").addEventListener("submit", () => setTimeout(() => location.reload(), 300));
       return;
