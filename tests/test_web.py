@@ -507,13 +507,16 @@ def test_web_usage_errors_exit_2(argv, needle):
 def test_demo_web_refuses_a_bad_or_taken_address(tmp_path):
     import socket
 
-    out = subprocess.run([sys.executable, "-m", "rowpilot", "demo", "--web", "nowhere", "--out", str(tmp_path / "a")],
-                         capture_output=True, text=True, timeout=30)
+    from conftest import free_port
+
+    listen = ["--listen", f"tcp/127.0.0.1:{free_port()}"]
+    out = subprocess.run([sys.executable, "-m", "rowpilot", "demo", "--web", "nowhere", "--out", str(tmp_path / "a"),
+                          *listen], capture_output=True, text=True, timeout=30)
     assert out.returncode == 2 and "--web 'nowhere': expected HOST:PORT" in out.stderr
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
         out = subprocess.run([sys.executable, "-m", "rowpilot", "demo", "--web", f"127.0.0.1:{port}",
-                              "--out", str(tmp_path / "b")], capture_output=True, text=True, timeout=30)
+                              "--out", str(tmp_path / "b"), *listen], capture_output=True, text=True, timeout=30)
     assert out.returncode == 2 and f"--web '127.0.0.1:{port}': cannot listen there" in out.stderr, out.stderr
