@@ -54,6 +54,7 @@ class SimSettings:
     # CorrectionsModel): fixed only with fresh corrections.
     caster_port: int = 0
     corrections_max_age_s: float = 5.0
+    corrections_convergence_s: float = 5.0
 
 
 def antenna_position(east_m: float, north_m: float, heading_deg: float, roll_deg: float, pitch_deg: float,
@@ -99,7 +100,8 @@ class VehicleAssembly:
         self.gnss = GnssEmulator(GnssEmulatorParams(noise=settings.noise), self.frame,
                                  np.random.default_rng(seeds[3]))
         if settings.caster_port:
-            self.gnss.model_corrections(CorrectionsParams(max_age_s=settings.corrections_max_age_s))
+            self.gnss.model_corrections(CorrectionsParams(max_age_s=settings.corrections_max_age_s,
+                                                          convergence_s=settings.corrections_convergence_s))
         self.caster = None  # the running CasterEmulator, set by sim.realtime.gnss_loop
         compass_params = TcmEmulatorParams() if settings.noise else TcmEmulatorParams(
             heading_noise_deg=0.0, pitch_noise_deg=0.0, roll_noise_deg=0.0)

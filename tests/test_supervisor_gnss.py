@@ -138,6 +138,17 @@ def test_old_corrections_raise_a_warning_in_any_mode_without_a_trip() -> None:
     assert all(a.code != AlarmCode.CORRECTIONS_LOST.value for a in rig.sup.alarms())
 
 
+def test_a_source_that_has_just_started_is_given_the_alarm_age() -> None:
+    rig = Rig.create()
+    rig.sup.on_corrections(GnssCorrections(stamp=rig.now, source="ntrip", state="connecting"), rig.now)
+    out = rig.run(9.0)
+    assert not [a for o in out for a in o.alarms if a.code == AlarmCode.CORRECTIONS_LOST.value]
+    rig.sup.on_corrections(GnssCorrections(stamp=rig.now, source="ntrip", state="connecting"), rig.now)
+    out = rig.run(1.5)
+    lost = [a for o in out for a in o.alarms if a.code == AlarmCode.CORRECTIONS_LOST.value]
+    assert lost and "no corrections received" in lost[0].message
+
+
 def test_config_limits() -> None:
     base = {"vehicle": {"id": "v", "kind": "wheeled"}}
     with pytest.raises(ConfigError, match="supervisor.engage_min_sats = 3 must be an integer in \\[4, 64\\]"):

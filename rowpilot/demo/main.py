@@ -86,6 +86,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gnss-fault", metavar="ROW:QUALITY:SECONDS", default=None,
                         help="fault injection: when row ROW (0 = the first) starts, the receiver reports GGA "
                              "quality QUALITY (e.g. 1 single, 5 float) for SECONDS, then RTK fixed again")
+    parser.add_argument("--no-corrections", action="store_true",
+                        help="no NTRIP: the simulated receiver holds RTK fixed without RTCM (the demo's default is "
+                             "the caster emulator -> rowpilot ntrip -> rowpilot gnss -> the receiver; --kill caster@T "
+                             f"takes the caster down for {CASTER_DOWN_S:g} s)")
     parser.add_argument("--plain", action="store_true", help="log lines instead of the live dashboard")
     parser.add_argument("--web", nargs="?", const=DEFAULT_WEB, default=None, metavar="HOST:PORT",
                         help=f"serve the cab display (rowpilot web) during the demo at HOST:PORT (default {DEFAULT_WEB});"
@@ -94,6 +98,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 class _Abort(Exception):
     """The demo cannot go on; the reason has been printed."""
+
+
+CASTER_DOWN_S = 2.5
+"""``--kill caster@T``: how long the caster emulator stays down. With the demo's
+2 s corrections age the receiver falls to float at 2 s and the drive to manual
+(the navigator stops on float, the supervisor trips); rowpilot ntrip's backoff
+(1 s, then 2 s) reconnects at about 3 s, the receiver converges to fixed
+DEMO_CONVERGENCE_S later and the demo engages again while the vehicle is still
+within the safe distance (a longer outage lets it drift off the row in manual,
+and the client's 10 s floor after repeated failures makes it longer still)."""
+DEMO_CORRECTIONS_MAX_AGE_S = 2.0
+DEMO_CONVERGENCE_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -207,7 +223,7 @@ def _port_problem(endpoint: str) -> str | None:
 
 def _parse_kills(items: list[str], kind: VehicleKind, timeout_s: float) -> list[tuple[str, float]]:
     """``--kill SERVICE@SECONDS``: a service this demo runs, a time in [0, timeout)."""
-    services = _services(kind)
+    services = [*_services(kind), "ntrip", "caster"]
     kills = []
     for item in items:
         name, at, when = item.partition("@")
@@ -264,6 +280,14 @@ def run(args: argparse.Namespace) -> int:
         return asyncio.run(_demo(args, vehicle, scenario, kills))
     except KeyboardInterrupt:
         return EXIT_INTERRUPTED
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def _services(kind: VehicleKind) -> list[str]:
@@ -330,6 +354,11 @@ async def _demo(args: argparse.Namespace, vehicle: str, scenario: DemoScenario,
             start_e, start_n, start_h = scenario.start()
             sim_argv = ["sim", *common, "--vehicle-kind", scenario.kind.value, "--seed", str(args.seed),
                         "--speed-kmh", f"{scenario.speed_kmh}", "--start", f"{start_e},{start_n},{start_h}"]
+            caster_port = 0 if getattr(args, "no_corrections", False) else _free_port()
+            if caster_port:
+                sim_argv += ["--ntrip-caster", str(caster_port),
+                             "--corrections-max-age", f"{DEMO_CORRECTIONS_MAX_AGE_S:g}",
+                             "--corrections-convergence", f"{DEMO_CONVERGENCE_S:g}"]
             sim_cfg = work / "sim.toml"
             # The simulator's own config: the same vehicle, with placeholders for the
             # devices it is about to create.
@@ -355,6 +384,9 @@ async def _demo(args: argparse.Namespace, vehicle: str, scenario: DemoScenario,
             await _wait_alive(tokens, 30.0)
             for name in _services(scenario.kind):
                 await start(child(name, [name, "--config", str(cfg_file), "--log-level", "INFO"]))
+            if caster_port:
+                await start(child("ntrip", ["ntrip", "--config", str(cfg_file), "--caster", f"127.0.0.1:{caster_port}",
+                                            "--mountpoint", "SIM", "--gga-interval", "5", "--log-level", "INFO"]))
             if args.web is not None:
                 await _start_web(args.web, cfg_file, work, start, child)
             code = await _operate(args, bus, keys, scenario, state, sup, kills, stop, out, work)
@@ -502,8 +534,9 @@ async def _operate(args, bus: ZenohBus, keys: KeySpace, scenario: DemoScenario, 
     samples = bus.subscribe(keys.everything(), maxsize=4096, overflow=Overflow.DROP_OLDEST)
     tokens = bus.subscribe_liveliness(keys.health_all())
     started = time.monotonic()
-    wanted = set(_services(scenario.kind))
+    wanted = set(_services(scenario.kind)) | (set() if getattr(args, "no_corrections", False) else {"ntrip"})
     engaged_at: float | None = None
+    caster_up_at: float | None = None
     next_engage = 0.0
     last_reply = ""
     fault: GnssFault | None = args.gnss_fault
@@ -550,7 +583,18 @@ async def _operate(args, bus: ZenohBus, keys: KeySpace, scenario: DemoScenario, 
                 control.send(m.SimControl(stamp=time.time(), gnss_quality=int(m.GgaFixQuality.RTK_FIXED)))
                 state.events.append("fault injection: GNSS back to RTK fixed")
                 fault = None
+            if caster_up_at is not None and now >= caster_up_at:
+                control.send(m.SimControl(stamp=time.time(), caster="up"))
+                state.events.append("fault injection: caster back up")
+                caster_up_at = None
             for name, when in list(kills):
+                if engaged_at is not None and time.monotonic() - engaged_at >= when and name == "caster":
+                    kills.remove((name, when))
+                    control.send(m.SimControl(stamp=time.time(), caster="down"))
+                    caster_up_at = time.monotonic() + CASTER_DOWN_S
+                    state.events.append(f"fault injection: NTRIP caster down for {CASTER_DOWN_S:g} s")
+                    state.interruptions.append(f"caster down at {time.monotonic() - started:.1f} s")
+                    continue
                 if engaged_at is not None and time.monotonic() - engaged_at >= when:
                     kills.remove((name, when))
                     target = sup.child(name)

@@ -223,6 +223,7 @@ class Observations:
         "heading_at", "attitude_at", "nav_at", "nav", "steer_request_at",
         "status_at", "status_progress_at", "status", "alive", "event_log_error",
         "fix_sats", "fix_hdop", "fix_diff_age_s", "corrections_at", "corrections_age_s", "corrections_source",
+        "corrections_since",
     )
 
     def __init__(self) -> None:
@@ -247,6 +248,7 @@ class Observations:
         self.corrections_at: float | None = None  # receipt of the last gnss/corrections
         self.corrections_age_s: float | None = None  # its age of the last RTCM frame (None: none yet)
         self.corrections_source: str = ""
+        self.corrections_since: float | None = None  # receipt of the first gnss/corrections
 
 
 # -- the rules: one small function each ------------------------------------------------
@@ -433,6 +435,10 @@ def check_corrections_alarm(p: SupervisorParams, o: Observations, now: float) ->
     """Warning in any mode: corrections older than ``correction_alarm_age_s``.
     It does not trip by itself: the receiver falls from RTK fixed, which does."""
     age = correction_age_s(o, now)
+    if age is not None and math.isinf(age) and o.corrections_since is not None:
+        # None received yet: a source that has just started is given the alarm age.
+        if now - o.corrections_since <= p.correction_alarm_age_s:
+            return None
     if age is None or age <= p.correction_alarm_age_s:
         return None
     return Failure(AlarmCode.CORRECTIONS_LOST.value,
@@ -798,6 +804,8 @@ class Supervisor:
         """gnss/corrections: the age of the last RTCM frame, as its publisher saw it."""
         o = self._obs
         o.corrections_at = now
+        if o.corrections_since is None:
+            o.corrections_since = now
         o.corrections_age_s = corrections.age_s
         o.corrections_source = corrections.source
         self._evaluate(now)
