@@ -520,3 +520,31 @@ def test_demo_web_refuses_a_bad_or_taken_address(tmp_path):
         out = subprocess.run([sys.executable, "-m", "rowpilot", "demo", "--web", f"127.0.0.1:{port}",
                               "--out", str(tmp_path / "b"), *listen], capture_output=True, text=True, timeout=30)
     assert out.returncode == 2 and f"--web '127.0.0.1:{port}': cannot listen there" in out.stderr, out.stderr
+
+
+async def test_the_picker_lists_every_vehicle_and_each_page_shows_its_choice():
+    clock = Clock()
+    bus = FakeBus(clock=clock)
+    cfg = default_vehicle_config("v1")
+    hub = server.Hub(WebConfig(), None, server._outline_factory(cfg), clock=clock)  # every vehicle
+    hub.attach(bus)
+    for vehicle, xte in (("v1", 0.01), ("v2", -0.02)):
+        keys = KeySpace(vehicle)
+        bus.deliver(keys.key(Signal.GNSS_FIX), m.encode(EXAMPLES[Signal.GNSS_FIX]))
+        bus.deliver(keys.key(Signal.NAV_STATE), m.encode(m.NavState(stamp=T0, xte_m=xte, heading_error_deg=0.0,
+                                                                     segment=0, progress=0.0, done=False)))
+    await asyncio.sleep(0)
+    first, second = server.Page(_Ws(), None, None), server.Page(_Ws(), None, "v2")
+    hub.pages |= {first, second}
+    hub.push(clock.t)
+    a, b = (json.loads(p.take()[-1]) for p in (first, second))
+    assert [f["vehicle"] for f in a["fleet"]] == ["v1", "v2"] and a["fleet"] == b["fleet"]
+    assert a["state"]["vehicle"] == "v1" and a["state"]["nav"]["xte_m"] == 0.01  # the first seen by default
+    assert b["state"]["vehicle"] == "v2" and b["state"]["nav"]["xte_m"] == -0.02
+    first.vehicle = "v2"  # picked in the page: the plan, track and history of v2 come first
+    hub.push(clock.t)
+    kinds = [json.loads(x)["type"] for x in first.take()]
+    assert kinds == ["track", "history", "plan", "state"]
+    first.vehicle = "v9"  # gone or never seen: the default again
+    hub.push(clock.t)
+    assert json.loads(first.take()[-1])["state"]["vehicle"] == "v1"
