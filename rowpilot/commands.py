@@ -26,6 +26,8 @@ COMMANDS: tuple[Command, ...] = (
     Command("steering", "rowpilot.services.steering.main", "steering controller: steer/command at 50 Hz"),
     Command("bridge-can", "rowpilot.bridge.can_bridge", "Zenoh <-> CAN bridge to the wheeled steering ECU (0x005/0x006)"),
     Command("bridge-serial", "rowpilot.bridge.serial_bridge", "Zenoh <-> RS232 bridge to the tracked steering controller"),
+    Command("bridge-isobus", "rowpilot.bridge.isobus_bridge",
+            "Zenoh <-> ISOBUS guidance (ISO 11783-7 GSC/GMI) to a steer-ready tractor"),
     Command("supervisor", "rowpilot.services.supervisor.main", "mode switching and safety rules: supervisor/mode"),
     Command("router", "rowpilot.services.router", "Zenoh router for the vehicle IPC"),
     Command("sim", "rowpilot.sim.main", "real-time simulator: emulated devices on ptys and slcan"),
