@@ -60,6 +60,8 @@ __all__ = [
     "CalibrationPoint",
     "Circle",
     "CommandSequence",
+    "CurvatureSteering",
+    "CurvatureSteeringParams",
     "SteeringFault",
     "TrackedSteering",
     "TrackedSteeringParams",
@@ -74,6 +76,9 @@ __all__ = [
     "bicycle_angle_from_turn_radius_deg",
     "build_tracked_command",
     "build_wheeled_command",
+    "bicycle_deg_from_curvature",
+    "curvature_from_bicycle_deg",
+    "curvature_params_from_config",
     "fit_circle",
     "fit_was_calibration",
     "heading_pid_params_from_config",
@@ -893,3 +898,115 @@ class WheeledSteeringNode:
         if self._faults:
             cmd = msgspec.structs.replace(cmd, mode=Mode.MANUAL, faults=list(self._faults))
         return cmd
+
+
+# -- ISOBUS: a curvature-commanded vehicle (docs/isobus.md) -----------------------------------------
+
+
+@dataclass(frozen=True)
+class CurvatureSteeringParams:
+    """Built by :func:`curvature_params_from_config`: the bicycle's wheelbase
+    ([wheeled]) and the tractor's limits ([curvature]). No wheel-angle sensor: the
+    steering controller closes its own loop on the curvature."""
+
+    wheelbase_m: float
+    max_curvature_1pm: float
+    curvature_rate_1pms: float
+    request_timeout_s: float
+
+    def __post_init__(self) -> None:
+        if not (self.wheelbase_m > 0.0 and self.max_curvature_1pm > 0.0 and self.curvature_rate_1pms > 0.0
+                and self.request_timeout_s > 0.0):
+            raise ValueError("CurvatureSteeringParams: every value must be positive")
+
+
+def curvature_from_bicycle_deg(bicycle_deg: float, wheelbase_m: float) -> float:
+    """The kinematic bicycle's curvature (1/m, positive left) for a bicycle angle
+    (deg, positive left): kappa = tan(d) / L."""
+    d_deg = _clamp(bicycle_deg, -MAX_BICYCLE_ANGLE_DEG, MAX_BICYCLE_ANGLE_DEG)
+    return math.tan(math.radians(d_deg)) / wheelbase_m
+
+
+def bicycle_deg_from_curvature(curvature_1pm: float, wheelbase_m: float) -> float:
+    return math.degrees(math.atan(curvature_1pm * wheelbase_m))
+
+
+class CurvatureSteering:
+    """nav/steer_request -> an ISOBUS curvature command, 50 Hz.
+
+    The request's bicycle angle becomes the curvature tan(d) / L, clamped to
+    +-``max_curvature_1pm``; the command moves towards it at no more than
+    ``curvature_rate_1pms``. While the bridge reports manual, the command sits on
+    the machine's own estimated curvature (steer/status), so that "intended to
+    steer" starts where the wheels are (bumpless). A request older than
+    ``request_timeout_s`` asks for manual and holds the last curvature, as the
+    wheeled path holds its set-point.
+    """
+
+    def __init__(self, params: CurvatureSteeringParams) -> None:
+        self._params = params
+        self._seq = CommandSequence()
+        self._target = 0.0
+        self._commanded = 0.0
+        self._received_at: float | None = None
+        self._last_tick: float | None = None
+        self._engaged = False
+        self.clamped = False
+
+    @property
+    def params(self) -> CurvatureSteeringParams:
+        return self._params
+
+    @property
+    def target_1pm(self) -> float:
+        return self._target
+
+    @property
+    def commanded_1pm(self) -> float:
+        return self._commanded
+
+    def on_request(self, request: SteerRequest, now: float) -> float:
+        """Take a request received at ``now``; returns the (clamped) target curvature."""
+        p = self._params
+        wanted = curvature_from_bicycle_deg(request.angle_deg, p.wheelbase_m)
+        self._target = _clamp(wanted, -p.max_curvature_1pm, p.max_curvature_1pm)
+        self.clamped = self._target != wanted
+        self._received_at = now
+        return self._target
+
+    def on_status(self, status: SteerStatus) -> None:
+        """The bridge's steer/status: the machine's estimated curvature, and whether it steers."""
+        self._engaged = status.mode is Mode.AUTO
+        if not self._engaged and status.curvature_1pm is not None:
+            limit = self._params.max_curvature_1pm
+            self._commanded = _clamp(status.curvature_1pm, -limit, limit)
+
+    def request_fresh(self, now: float) -> bool:
+        return self._received_at is not None and now - self._received_at <= self._params.request_timeout_s
+
+    def command(self, now: float) -> SteerCommand:
+        """The 50 Hz steer/command."""
+        p = self._params
+        dt = 0.0 if self._last_tick is None else max(0.0, now - self._last_tick)
+        self._last_tick = now
+        fresh = self.request_fresh(now)
+        if fresh:
+            step = p.curvature_rate_1pms * dt
+            self._commanded += _clamp(self._target - self._commanded, -step, step)
+        return SteerCommand(
+            stamp=now,
+            kind=VehicleKind.ISOBUS,
+            mode=Mode.AUTO if fresh else Mode.MANUAL,
+            target_angle_deg=bicycle_deg_from_curvature(self._commanded, p.wheelbase_m),
+            curvature_1pm=self._commanded,
+            seq=self._seq.next(),
+        )
+
+
+def curvature_params_from_config(cfg: VehicleConfig) -> CurvatureSteeringParams:
+    return CurvatureSteeringParams(
+        wheelbase_m=cfg.wheeled.wheelbase_m,
+        max_curvature_1pm=cfg.curvature.max_1pm,
+        curvature_rate_1pms=cfg.curvature.rate_1pms,
+        request_timeout_s=cfg.steering.request_timeout_s,
+    )

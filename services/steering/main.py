@@ -28,9 +28,11 @@ from rowpilot.services.runtime.schedule import ticks
 from rowpilot.services.runtime.service import ServiceContext, run_service
 from rowpilot.services.steering.core import (
     ActuatorMonitor,
+    CurvatureSteering,
     TrackedSteering,
     WheeledSteering,
     WheeledSteeringNode,
+    curvature_params_from_config,
     monitor_params_from_config,
     tracked_params_from_config,
     wheeled_params_from_config,
@@ -72,6 +74,8 @@ async def main(ctx: ServiceContext) -> None:
     period = 1.0 / ctx.config.steering.rate_hz
     if ctx.config.kind is VehicleKind.WHEELED:
         await _run_wheeled(ctx, requests, pub, period)
+    elif ctx.config.kind is VehicleKind.ISOBUS:
+        await _run_curvature(ctx, requests, pub, period)
     else:
         await _run_tracked(ctx, requests, pub, period)
 
@@ -149,4 +153,37 @@ async def _run_tracked(ctx: ServiceContext, requests: Inbox[Sample], pub, period
         tg.create_task(take_requests())
         tg.create_task(take_heading())
         tg.create_task(take_challenges())
+        tg.create_task(publish())
+
+
+async def _run_curvature(ctx: ServiceContext, requests: Inbox[Sample], pub, period: float) -> None:
+    """ISOBUS: the navigator's bicycle angle as a curvature command within the
+    tractor's limits (services/steering/core.py CurvatureSteering); the machine's
+    own controller closes the loop, so there is no actuator monitor here."""
+    steering = CurvatureSteering(curvature_params_from_config(ctx.config))
+    statuses = ctx.bus.subscribe(ctx.keys.key(Signal.STEER_STATUS), maxsize=INPUT_INBOX, overflow=Overflow.DROP_OLDEST)
+
+    async def take_requests() -> None:
+        async for sample in requests:
+            req = ctx.decode(sample, m.SteerRequest, "nav/steer_request")
+            if req is not None:
+                steering.on_request(req, sample.received)
+
+    async def watch_status() -> None:
+        async for sample in statuses:
+            st = ctx.decode(sample, m.SteerStatus, "steer/status")
+            if st is not None:
+                pub.signer.saw(st)
+                steering.on_status(st)
+
+    async def publish() -> None:
+        async for _ in _ticks(ctx, period):
+            now = ctx.clock()
+            pub.send(steering.command(now))
+            ctx.diag.tick("steer/command", now)
+            ctx.diag.set_drops("nav/steer_request", requests.dropped)
+
+    async with asyncio.TaskGroup() as tg:
+        tg.create_task(take_requests())
+        tg.create_task(watch_status())
         tg.create_task(publish())
