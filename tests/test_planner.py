@@ -174,7 +174,7 @@ def test_skips_replace_omegas_when_the_width_is_below_twice_the_radius():
     plain = plan_coverage(f, WHEELED, PlannerParams(pattern="serpentine"))
     assert plain.metrics["turns_by_kind"] == {"omega": plain.metrics["turns"]}
     assert narrow.metrics["non_working_length_m"] < 0.85 * plain.metrics["non_working_length_m"]
-    wide = plan_coverage(f, VehicleSpec(VehicleKind.WHEELED, 10.0, 4.5))
+    wide = plan_coverage(f, VehicleSpec(VehicleKind.WHEELED, 10.0, 4.5), PlannerParams(swath_heading_deg=90.0))
     assert wide.pattern == "serpentine" and set(wide.metrics["turns_by_kind"]) == {"u-turn"}
 
 

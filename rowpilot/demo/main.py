@@ -36,6 +36,7 @@ from rowpilot.services.launcher.procs import ChildSpec, Supervisor
 from rowpilot.services.navigator.mission import save_mission
 from rowpilot.services.runtime.bus import Overflow, ZenohBus
 from rowpilot.services.runtime.config import DEFAULT_ROUTER_ENDPOINT, ZenohSettings
+from rowpilot.services.runtime.errors import ServiceError
 from rowpilot.services.runtime.service import setup_logging
 
 log = logging.getLogger(__name__)
@@ -80,7 +81,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         default=None, help=f"travel speed, (0, {MAX_SPEED_KMH:g}] km/h")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--timeout-s", type=_bounded(float, 0.0, MAX_TIMEOUT_S, open_low=True, unit="s"),
-                        default=240.0, help=f"give up after this long, (0, {MAX_TIMEOUT_S:g}] s")
+                        default=None, help=f"give up after this long, (0, {MAX_TIMEOUT_S:g}] s (default 240 s; "
+                                           "with --field twice the mission's driving time + 120 s)")
     parser.add_argument("--kill", metavar="SERVICE@SECONDS", action="append", default=[],
                         help="fault injection: SIGKILL a service this long after engaging (repeatable)")
     parser.add_argument("--gnss-fault", metavar="ROW:QUALITY:SECONDS", default=None,
@@ -91,6 +93,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the caster emulator -> rowpilot ntrip -> rowpilot gnss -> the receiver; --kill caster@T "
                              f"takes the caster down for {CASTER_DOWN_S:g} s)")
     parser.add_argument("--plain", action="store_true", help="log lines instead of the live dashboard")
+    parser.add_argument("--field", nargs="?", const="", default=None, metavar="FILE",
+                        help="plan and drive a field boundary (GeoJSON, KML, ISOXML, shapefile: rowpilot plan); "
+                             "without FILE the shipped 24 x 20 m demo field (needs the plan extra)")
     parser.add_argument("--web", nargs="?", const=DEFAULT_WEB, default=None, metavar="HOST:PORT",
                         help=f"serve the cab display (rowpilot web) during the demo at HOST:PORT (default {DEFAULT_WEB});"
                              " prints its URL and a login token")
@@ -261,7 +266,17 @@ def run(args: argparse.Namespace) -> int:
         print(f"rowpilot demo: {problem}", file=sys.stderr)
         return EXIT_USAGE
     vehicle, kind = _kind(args)
-    scenario = DemoScenario.default(kind, args.rows, args.row_length_m, args.speed_kmh)
+    try:
+        scenario = DemoScenario.default(kind, args.rows, args.row_length_m, args.speed_kmh, _field_file(args))
+    except ImportError as err:
+        print(f"rowpilot demo: --field needs the plan extra (pip install 'rowpilot[plan]'): {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except ServiceError as err:  # a boundary that cannot be read or planned: names the file and the feature
+        print(f"rowpilot demo: --field: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.timeout_s is None:
+        args.timeout_s = 240.0 if scenario.field is None else min(
+            MAX_TIMEOUT_S, 2.0 * scenario.path_length_m() / (scenario.speed_kmh / 3.6) + 120.0)
     try:
         kills = _parse_kills(args.kill, kind, args.timeout_s)
     except ValueError as err:
@@ -280,6 +295,16 @@ def run(args: argparse.Namespace) -> int:
         return asyncio.run(_demo(args, vehicle, scenario, kills))
     except KeyboardInterrupt:
         return EXIT_INTERRUPTED
+
+
+def _field_file(args: argparse.Namespace) -> str | None:
+    """``--field``: the file given, or the shipped demo field; None without --field."""
+    field = getattr(args, "field", None)
+    if field is None or field:
+        return field
+    from importlib import resources
+
+    return str(resources.files("rowpilot.services.planner") / "fields" / "demo-field.geojson")
 
 
 def _free_port() -> int:
@@ -488,7 +513,7 @@ def _ingest(state: LiveState, key: str, payload: bytes) -> None:
 def _render(state: LiveState, scenario: DemoScenario, elapsed_s: float):
     from rich.table import Table
 
-    t = Table(title=f"rowpilot demo: {scenario.kind.value}, {scenario.rows} rows x {scenario.row_length_m:.0f} m, "
+    t = Table(title=f"rowpilot demo: {scenario.kind.value}, {scenario.summary}, "
                     f"{scenario.speed_kmh:.1f} km/h   t = {elapsed_s:5.1f} s", show_header=False, expand=False)
     t.add_column(style="bold")
     t.add_column()

@@ -469,6 +469,11 @@ HEADING_MAX_AGE_S: Final = 0.3
 ATTITUDE_MAX_AGE_S: Final = 0.25
 """A compass/attitude is fresh for 5 periods of the 20 Hz compass."""
 
+APPROACH_BEFORE_M: Final = 10.0
+APPROACH_MAX_XTE_M: Final = 2.5
+"""A vehicle at most this far before the mission's first segment, and this near its line,
+starts the mission there rather than resuming on another segment (NavigatorNode)."""
+
 
 class NavigatorNode:
     """Everything ``rowpilot navigator`` decides, fed with the messages it receives.
@@ -500,6 +505,14 @@ class NavigatorNode:
         self._resumed = False
         return self.navigator.load(self.path, self.mission_id, now)
 
+    def _approaching(self, index: int, east: float, north: float, heading_deg: float) -> bool:
+        """The vehicle is on, or lined up just before, segment ``index`` (its mission start):
+        then it starts there, even where a later segment passes closer (a closed headland
+        pass ends where it began; a transit may cross the start)."""
+        proj = self.path.project_on(index, east, north)
+        return (abs(proj.xte_m) <= APPROACH_MAX_XTE_M and abs(proj.heading_error_deg(heading_deg)) <= 60.0
+                and -APPROACH_BEFORE_M <= proj.local_s_m <= proj.segment_length_m)
+
     def on_heading(self, heading: GnssHeading, received: float) -> None:
         if heading.quality > 0:  # 0: the receiver says its heading is invalid
             self._heading = (heading, received)
@@ -527,7 +540,8 @@ class NavigatorNode:
         if not self._resumed:
             self._resumed = True
             segment = self.path.acquire(east, north, heading_deg)
-            if segment is not None and segment != self.navigator.segment_index:
+            if (segment is not None and segment != self.navigator.segment_index
+                    and not self._approaching(self.navigator.segment_index, east, north, heading_deg)):
                 events.append(self.navigator.load(self.path, self.mission_id, now, start_segment=segment))
         out = self.navigator.update(NavFix(east_m=east, north_m=north, heading_deg=heading_deg,
                                            speed_mps=fix.speed_mps or 0.0, quality=fix.quality,

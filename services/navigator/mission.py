@@ -8,7 +8,13 @@ Format (``"format": "rowpilot-mission"``, ``"version": 1``)::
      "segments": [
        {"type": "line", "kind": "row", "row": 0, "start_m": [0, 0], "end_m": [0, 70]},
        {"type": "arc", "kind": "turn", "row": null, "start_m": [0, 70],
-        "start_heading_deg": 0, "radius_m": 4.5, "turn_deg": -90}]}
+        "start_heading_deg": 0, "radius_m": 4.5, "turn_deg": -90},
+       {"type": "curve", "kind": "row", "row": 1, "points_m": [[9, 79], [12, 70], ...],
+        "spacing_m": 0.5}]}
+
+A ``curve`` (an AB curve: a recorded drive or a drawn polyline) is loaded as an
+arc chain (services/navigator/curves.py): resampled every ``spacing_m`` and each
+step an arc of the local curvature, so the controllers see its curvature.
 
 The segments are authoritative (a plan may have been edited by hand after it
 was generated); a file with a plan and no segments is generated from the plan.
@@ -29,6 +35,7 @@ import msgspec
 
 from rowpilot.protocol.geodesy import LocalFrame
 from rowpilot.protocol.messages import NavPlan, VehicleKind
+from rowpilot.services.navigator.curves import arc_chain
 from rowpilot.services.navigator.paths import ArcSegment, Path, PathError, PathSegment, Segment, SegmentKind
 from rowpilot.services.navigator.plans import FieldPlan, PlanError, PlanParams, Side, plan_field, to_nav_plan
 from rowpilot.services.runtime.errors import ServiceError
@@ -116,13 +123,20 @@ class _Arc(msgspec.Struct, tag_field="type", tag="arc", forbid_unknown_fields=Tr
     row: int | None = None
 
 
+class _Curve(msgspec.Struct, tag_field="type", tag="curve", forbid_unknown_fields=True):
+    kind: SegmentKind
+    points_m: list[_Point]
+    row: int | None = None
+    spacing_m: float = 0.5
+
+
 class _MissionDoc(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     format: str = FORMAT
     version: int = VERSION
     mission_id: str
     origin: _Origin | None = None
     plan: _Plan | None = None
-    segments: list[_Line | _Arc] = []
+    segments: list[_Line | _Arc | _Curve] = []
 
 
 # -- encode --------------------------------------------------------------------------------
@@ -211,7 +225,7 @@ def mission_from_json(data: bytes | str, source: str = "<mission>") -> Mission:
     return Mission(doc.mission_id, path, origin, plan)
 
 
-def _path_from_docs(docs: list[_Line | _Arc], source: str) -> Path:
+def _path_from_docs(docs: list[_Line | _Arc | _Curve], source: str) -> Path:
     segments: list[PathSegment] = []
     for i, d in enumerate(docs):
         if d.row is not None and d.row < 0:
@@ -219,6 +233,10 @@ def _path_from_docs(docs: list[_Line | _Arc], source: str) -> Path:
         try:
             if isinstance(d, _Line):
                 segments.append(Segment(*d.start_m, *d.end_m, d.kind, d.row))
+            elif isinstance(d, _Curve):
+                if not 0.05 <= d.spacing_m <= 10.0:
+                    raise PathError(f"spacing_m = {d.spacing_m} must be in [0.05, 10] m")
+                segments.extend(arc_chain(d.points_m, d.spacing_m, d.kind, d.row))
             else:
                 segments.append(
                     ArcSegment.from_start(*d.start_m, d.start_heading_deg, d.radius_m, d.turn_deg, d.kind, d.row)

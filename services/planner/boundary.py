@@ -134,17 +134,18 @@ def _polygon(exterior, holes, where: str) -> Polygon:
     return poly
 
 
-def _assemble(shapes: list[_Shape], source: str, name: str) -> Field:
+def _assemble(shapes: list[_Shape], source: str, name: str, origin: LocalFrame | None = None) -> Field:
     if not any(s.radius_m is None for s in shapes):
         raise BoundaryError(f"{source}: no polygon (a field boundary needs a Polygon or MultiPolygon)")
     first = next(s for s in shapes if s.radius_m is None)
     lons = [p[0] for s in shapes for p in s.exterior]
     lats = [p[1] for s in shapes for p in s.exterior]
-    try:
-        # The origin: the first boundary's first vertex, rounded (a reproducible frame).
-        origin = LocalFrame(round(first.exterior[0][1], 7), round(first.exterior[0][0], 7), 0.0)
-    except ValueError as err:
-        raise BoundaryError(f"{first.where}: {err}") from err
+    if origin is None:
+        try:
+            # The origin: the first boundary's first vertex, rounded (a reproducible frame).
+            origin = LocalFrame(round(first.exterior[0][1], 7), round(first.exterior[0][0], 7), 0.0)
+        except ValueError as err:
+            raise BoundaryError(f"{first.where}: {err}") from err
     if max(lons) - min(lons) > 1.0 or max(lats) - min(lats) > 1.0:
         raise BoundaryError(f"{source}: the shapes span more than 1 degree: not one field")
     polys: list[tuple[_Shape, Polygon]] = []
@@ -404,8 +405,13 @@ def _load_shapefile(file: FilePath) -> list[_Shape]:
 # -- dispatch -------------------------------------------------------------------------------------
 
 
-def load_boundary(file: str | FilePath, field_id: str | None = None) -> Field:
-    """Read a boundary file (``.geojson/.json``, ``.kml``, ``.xml`` ISOXML, ``.shp``)."""
+def load_boundary(file: str | FilePath, field_id: str | None = None, origin: LocalFrame | None = None) -> Field:
+    """Read a boundary file (``.geojson/.json``, ``.kml``, ``.xml`` ISOXML, ``.shp``).
+
+    ``origin``: the local frame to plan in. It must be the GNSS origin the vehicle's
+    gnss service uses (``[gnss] origin_lat_deg/lon_deg``): the navigator compares
+    the mission's metres with the fixes' metres. Default: the first boundary vertex.
+    """
     file = FilePath(file)
     suffix = file.suffix.lower()
     name = file.stem
@@ -424,4 +430,4 @@ def load_boundary(file: str | FilePath, field_id: str | None = None) -> Field:
             shapes, name = _load_isoxml(file, text, field_id)
         else:
             raise BoundaryError(f"{file}: unknown boundary type {suffix!r} (use .geojson, .kml, .xml ISOXML or .shp)")
-    return _assemble(shapes, str(file), name)
+    return _assemble(shapes, str(file), name, origin)

@@ -49,6 +49,7 @@ from shapely import affinity
 from shapely.geometry import LineString, MultiPolygon, Point, Polygon, box
 
 from rowpilot.protocol.messages import VehicleKind
+from rowpilot.services.navigator.curves import arc_chain
 from rowpilot.services.navigator.paths import Path, PathSegment, Segment, SegmentKind
 from rowpilot.services.planner.boundary import Field, _parts
 from rowpilot.services.planner.turns import Builder, TurnKind, dubins, swath_turn, turn_kind_for, turn_length
@@ -58,6 +59,8 @@ __all__ = ["CoverageError", "CoveragePlan", "PlannerParams", "Swath", "VehicleSp
            "plan_coverage"]
 
 Pattern = Literal["auto", "serpentine", "skip"]
+RING_SPACING_M = 0.5  # wheeled headland passes: arc-chain step
+TRANSIT_RADIUS_FACTOR = 1.5  # wheeled transits: first tried on 1.5 x the minimum radius
 _GRID = 1e-3  # overlay precision of the coverage metrics (GEOS drops slivers of touching strips without it)
 Objective = Literal["turns", "non-working"]
 
@@ -299,6 +302,7 @@ class _Transits:
         shapely.prepare(self.check)
         shapely.prepare(area)
         self._nodes: list[tuple[float, float]] | None = None
+        self.rings: dict = {}  # headland passes already built (the same for every swath angle)
         self._adj: dict[int, list[tuple[int, float]]] = {}
 
     def inside(self, segments: list[PathSegment], geom=None) -> bool:
@@ -381,18 +385,61 @@ class _Transits:
             node = prev[node]
         return [p, *reversed(chain), q]
 
-    def path(self, start: tuple[float, float, float], goal: tuple[float, float, float]) -> list[PathSegment]:
-        """Pose to pose: Dubins if it stays in the field, else through the visibility graph."""
+    def set_vias(self, rings: list[list[LineString]], spacing_m: float = 4.0) -> None:
+        """Poses along the headland passes (both directions) that transits may pass through."""
+        pts = []
+        for pass_rings in rings:
+            for ring in pass_rings:
+                n = max(4, int(ring.length / spacing_m))
+                for i in range(n):
+                    a, b = ring.interpolate(i * ring.length / n), ring.interpolate(i * ring.length / n + 0.5)
+                    ang = math.atan2(b.y - a.y, b.x - a.x)
+                    pts += [(a.x, a.y, ang), (a.x, a.y, ang + math.pi)]
+        self._vias = np.array(pts) if pts else np.zeros((0, 3))
+
+    @property
+    def radii(self) -> tuple[float, ...]:
+        """Transit turn radii, tried in order: wheeled 1.5 r then r (a Dubins path reverses its
+        curvature at once; the margin lets the wheels catch up at speed), tracked 1 m (2 R),
+        arcs its heading loop follows."""
         r = self.vehicle.min_turn_radius_m
-        if self.vehicle.tracked:
-            pts = self.waypoints(start[:2], goal[:2])
-            b = Builder.at(*start)
-            for x, y in pts[1:]:
-                b.line_to(x, y, SegmentKind.HEADLAND)
-            return b.segments
+        return (max(1.0, 2.0 * r),) if self.vehicle.tracked else (TRANSIT_RADIUS_FACTOR * r, r)
+
+    def path(self, start: tuple[float, float, float], goal: tuple[float, float, float]) -> list[PathSegment]:
+        """Pose to pose: a Dubins path if it stays in the field; else two Dubins paths through
+        a pose on a headland pass; else through the visibility graph of the drivable area."""
+        for r in self.radii:
+            found = self._dubins_path(start, goal, r)
+            if found is not None:
+                return found
+        return self._graph_path(start, goal, self.radii[-1])
+
+    def _dubins_path(self, start, goal, r: float) -> list[PathSegment] | None:
         direct = dubins(start, goal, r)
         if self.inside(direct):
             return direct
+        vias = getattr(self, "_vias", None)
+        if vias is not None and len(vias):
+            detour = (np.hypot(vias[:, 0] - start[0], vias[:, 1] - start[1])
+                      + np.hypot(vias[:, 0] - goal[0], vias[:, 1] - goal[1]))
+            best = None
+            for k in np.argsort(detour)[:24]:
+                via = (float(vias[k][0]), float(vias[k][1]), float(vias[k][2]))
+                if best is not None and detour[k] >= best[0]:
+                    break
+                a = dubins(start, via, r)
+                la = sum(x.length_m for x in a)
+                if best is not None and la >= best[0] or not self.inside(a):
+                    continue
+                b = dubins(via, goal, r)
+                total = la + sum(x.length_m for x in b)
+                if (best is None or total < best[0]) and self.inside(b):
+                    best = (total, a + b)
+            if best is not None:
+                return best[1]
+        return None
+
+    def _graph_path(self, start, goal, r: float) -> list[PathSegment]:
         pts = self.waypoints(start[:2], goal[:2])
         segs: list[PathSegment] = []
         pose = start
@@ -417,20 +464,26 @@ class _Transits:
 
 def _sample(segments: list[PathSegment], step: float) -> np.ndarray:
     """Points every ``step`` (or closer) along the segments, ends included (vectorised)."""
-    chunks = []
-    for s in segments:
-        n = max(1, math.ceil(s.length_m / step))
-        t = np.linspace(0.0, s.length_m, n + 1)
+    if not segments:
+        return np.zeros((0, 2))
+    arcs = np.array([not isinstance(s, Segment) for s in segments])
+    length = np.array([s.length_m for s in segments])
+    counts = np.maximum(1, np.ceil(length / step).astype(int)) + 1
+    seg_of = np.repeat(np.arange(len(segments)), counts)
+    first = np.cumsum(counts) - counts
+    frac = (np.arange(int(counts.sum())) - np.repeat(first, counts)) / np.repeat(counts - 1, counts)
+    # Per segment: lines (x0, y0, x1, y1); arcs (cx, cy, r, start angle, sweep).
+    p = np.zeros((len(segments), 5))
+    for i, s in enumerate(segments):
         if isinstance(s, Segment):
-            (x0, y0), (x1, y1) = s.start, s.end
-            f = t / s.length_m
-            chunks.append(np.column_stack([x0 + f * (x1 - x0), y0 + f * (y1 - y0)]))
+            p[i, :4] = (s.start_east_m, s.start_north_m, s.end_east_m, s.end_north_m)
         else:
-            sign = 1.0 if s.sweep_rad > 0 else -1.0
-            phi = s.start_angle_rad + sign * t / s.radius_m
-            chunks.append(np.column_stack([s.centre_east_m + s.radius_m * np.cos(phi),
-                                           s.centre_north_m + s.radius_m * np.sin(phi)]))
-    return np.concatenate(chunks) if chunks else np.zeros((0, 2))
+            p[i] = (s.centre_east_m, s.centre_north_m, s.radius_m, s.start_angle_rad, s.sweep_rad)
+    q = p[seg_of]
+    is_arc = arcs[seg_of]
+    x = np.where(is_arc, q[:, 0] + q[:, 2] * np.cos(q[:, 3] + frac * q[:, 4]), q[:, 0] + frac * (q[:, 2] - q[:, 0]))
+    y = np.where(is_arc, q[:, 1] + q[:, 2] * np.sin(q[:, 3] + frac * q[:, 4]), q[:, 1] + frac * (q[:, 3] - q[:, 1]))
+    return np.column_stack([x, y])
 
 
 # -- the route ----------------------------------------------------------------------------------
@@ -635,17 +688,51 @@ def _headland_rings(area, vehicle: VehicleSpec, passes: int) -> list[list[LineSt
     for k in range(passes):
         poly = area.buffer(-(k + 0.5) * w)
         if not vehicle.tracked and not poly.is_empty:
-            poly = poly.buffer(-r).buffer(r, quad_segs=8) if not poly.buffer(-r).is_empty else poly
+            poly = poly.buffer(-r).buffer(r, quad_segs=32) if not poly.buffer(-r).is_empty else poly
         rings = [ln.simplify(0.05) for ln in _ring_lines(poly) if ln.length > 2.0 * w]
         if rings:
             out.append(rings)
     return out
 
 
+def _rotate_ring(ring: LineString, s_start: float) -> list[tuple[float, float]]:
+    """The closed ring's points starting (and ending) at distance ``s_start`` along it (not closed)."""
+    start = ring.interpolate(s_start)
+    rest = shapely.ops.substring(ring, s_start, ring.length) if s_start < ring.length - 1e-6 else None
+    head = shapely.ops.substring(ring, 0.0, s_start) if s_start > 1e-6 else None
+    coords: list[tuple[float, float]] = []
+    for part in (rest, head):
+        if part is not None and part.length > 1e-6:
+            coords += [c for c in part.coords if not coords or math.dist(c, coords[-1]) > 1e-4]
+    return [(start.x, start.y)] + [c for c in coords if math.dist(c, (start.x, start.y)) > 1e-4]
+
+
 def _drive_ring(route: _Route, ring: LineString, transits: _Transits) -> None:
     pose = route.pose
+    key = (id(ring), None if pose is None else tuple(round(v, 6) for v in pose), route.next_row)
+    cached = transits.rings.get(key)
+    if cached is None:
+        cached = transits.rings[key] = _ring_segments(route, ring, transits)
+    lead_in, segs, line = cached
+    route.next_row += 1
+    route.transit_m += sum(x.length_m for x in lead_in)
+    route.segments += lead_in
+    route.segments += segs
+    route.working_m += sum(x.length_m for x in segs)
+    route.headland_lines.append(line)
+
+
+def _ring_segments(route: _Route, ring: LineString, transits: _Transits):
+    """(lead-in transit, the pass's segments, its centreline) for the pass from the route's pose."""
+    pose = route.pose
     coords = list(ring.coords)[:-1]
-    if pose is not None:
+    if pose is None:
+        # The mission starts in the middle of the ring's longest straight (not on a corner).
+        pts = list(ring.coords)
+        k = max(range(len(pts) - 1), key=lambda i: math.dist(pts[i], pts[i + 1]))
+        s_mid = ring.project(Point((pts[k][0] + pts[k + 1][0]) / 2.0, (pts[k][1] + pts[k + 1][1]) / 2.0))
+        coords = _rotate_ring(ring, s_mid)
+    else:
         # Drive round in the direction of the current heading, entering a lane change ahead
         # (wheeled: 2 r + w along the ring from the nearest point, an S-curve in).
         s0 = ring.project(Point(pose[:2]))
@@ -659,26 +746,18 @@ def _drive_ring(route: _Route, ring: LineString, transits: _Transits) -> None:
             s0 = ring.project(Point(pose[:2]))
         v = transits.vehicle
         lead = 0.0 if v.tracked else 2.0 * v.min_turn_radius_m + v.working_width_m
-        s_start = (s0 + lead) % ring.length
-        start = ring.interpolate(s_start)
-        rest = shapely.ops.substring(ring, s_start, ring.length) if s_start < ring.length - 1e-6 else None
-        head = shapely.ops.substring(ring, 0.0, s_start) if s_start > 1e-6 else None
-        coords = []
-        for part in (rest, head):
-            if part is not None and part.length > 1e-6:
-                coords += [c for c in part.coords if not coords or math.dist(c, coords[-1]) > 1e-4]
-        coords = [(start.x, start.y)] + [c for c in coords if math.dist(c, (start.x, start.y)) > 1e-4]
-        segs = transits.path(pose, (*coords[0], _ang(coords[0], coords[1])))
-        route.transit_m += sum(x.length_m for x in segs)
-        route.segments += segs
+        coords = _rotate_ring(ring, (s0 + lead) % ring.length)
     coords.append(coords[0])
     row = route.next_row
-    route.next_row += 1
-    for p, q in zip(coords, coords[1:]):
-        if math.dist(p, q) > 1e-4:
-            route.segments.append(Segment(*p, *q, SegmentKind.ROW, row))
-            route.working_m += math.dist(p, q)
-    route.headland_lines.append(LineString(coords))
+    if transits.vehicle.tracked:  # straight sides, pivots at the corners
+        segs = [Segment(*p, *q, SegmentKind.ROW, row) for p, q in zip(coords, coords[1:]) if math.dist(p, q) > 1e-4]
+    else:  # an arc chain: the rounded corners' curvature for the controllers' feed-forward
+        segs = arc_chain(coords, RING_SPACING_M, SegmentKind.ROW, row, smooth=3)
+    lead_in: list[PathSegment] = []
+    if pose is not None:
+        first = segs[0]
+        lead_in = transits.path(pose, (*first.start, first.angle_at(0.0)))
+    return lead_in, segs, LineString(coords)
 
 
 # -- the planner --------------------------------------------------------------------------------
@@ -765,7 +844,7 @@ def _route(fld: Field, vehicle: VehicleSpec, params: PlannerParams, inner, strip
 def plan_coverage(fld: Field, vehicle: VehicleSpec, params: PlannerParams | None = None) -> CoveragePlan:
     """The coverage plan of ``fld`` for ``vehicle``; :class:`CoverageError` if none fits."""
     params = params or PlannerParams()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     w = vehicle.working_width_m
     need = _turn_need_m(vehicle, params)
     passes = max(params.headland_passes, math.ceil(need / w))
@@ -780,6 +859,7 @@ def plan_coverage(fld: Field, vehicle: VehicleSpec, params: PlannerParams | None
                 f"the field is too small for this vehicle (turns need {need:.1f} m of headland)")
         transits = _Transits(fld.area, vehicle, width)
         rings = _headland_rings(fld.area, vehicle, n)
+        transits.set_vias(rings)
         best = None
         check = fld.area.buffer(0.01)
         shapely.prepare(check)
@@ -788,7 +868,9 @@ def plan_coverage(fld: Field, vehicle: VehicleSpec, params: PlannerParams | None
             route, ncells = _route(fld, vehicle, params, inner, strips, rings, transits)
             if not route.segments:
                 continue
-            pts = _sample(route.segments, 0.5)
+            # Swaths and headland passes lie inside by construction: the manoeuvres are checked here,
+            # the whole route once for the chosen plan (below).
+            pts = _sample([x for x in route.segments if x.kind is not SegmentKind.ROW], 0.5)
             outside = int(np.sum(~shapely.contains_xy(check, pts[:, 0], pts[:, 1])))
             # A plan that stays in the field beats any that does not; then the objective.
             key = (outside > 0, route.non_working_m if params.objective == "non-working"
@@ -798,6 +880,8 @@ def plan_coverage(fld: Field, vehicle: VehicleSpec, params: PlannerParams | None
         if best is None:
             raise CoverageError(f"{fld.name}: no swath fits inside the headlands")
         _, angle, strips, route, ncells, outside = best
+        pts = _sample(route.segments, 0.5)
+        outside = int(np.sum(~shapely.contains_xy(check, pts[:, 0], pts[:, 1])))
         if outside == 0 or attempt == 2:
             break
         last_err = f"{outside} route points outside the field with {n} passes"
@@ -807,13 +891,13 @@ def plan_coverage(fld: Field, vehicle: VehicleSpec, params: PlannerParams | None
         inner=inner, headland_lines=route.headland_lines, swaths=route.swaths, cells=ncells,
         pattern=max(set(route.patterns), key=route.patterns.count) if route.patterns else "none",
     )
-    plan.metrics = _metrics(plan, route, outside, time.perf_counter() - t0)
+    plan.metrics = _metrics(plan, route, outside, time.perf_counter() - t0, time.process_time() - c0)
     if last_err and outside:
         plan.metrics["warning"] = last_err
     return plan
 
 
-def _metrics(plan: CoveragePlan, route: _Route, outside: int, seconds: float) -> dict:
+def _metrics(plan: CoveragePlan, route: _Route, outside: int, seconds: float, cpu_s: float) -> dict:
     fld, v, w = plan.field, plan.vehicle, plan.vehicle.working_width_m
     rects = [LineString([s.start, s.end]).buffer(w / 2.0, cap_style="flat") for s in plan.swaths]
     covered = shapely.union_all(rects, grid_size=_GRID) if rects else Polygon()
@@ -824,7 +908,11 @@ def _metrics(plan: CoveragePlan, route: _Route, outside: int, seconds: float) ->
     union_all = (shapely.intersection(shapely.union_all(everything, grid_size=_GRID), fld.area, grid_size=_GRID)
                  if everything else Polygon())
     sum_areas = sum(g.intersection(fld.area).area for g in everything)
-    radii = [s.radius_m for s in plan.path.segments if hasattr(s, "radius_m")]
+    # Turns and transits (the vehicle's manoeuvres) keep the minimum radius; headland passes
+    # follow the boundary, whose concave corners may be tighter (the vehicle swings wide there,
+    # away from the boundary): reported apart.
+    radii = [s.radius_m for s in plan.path.segments if hasattr(s, "radius_m") and s.kind is not SegmentKind.ROW]
+    pass_radii = [s.radius_m for s in plan.path.segments if hasattr(s, "radius_m") and s.kind is SegmentKind.ROW]
     speed = plan.params.speed_kmh / 3.6
     turn_speed = (plan.params.turn_speed_kmh or plan.params.speed_kmh) / 3.6
     turns = sum(route.turns.values())
@@ -853,8 +941,10 @@ def _metrics(plan: CoveragePlan, route: _Route, outside: int, seconds: float) ->
         "route_points_outside": outside,
         "smallest_turn_radius_m": round(min(radii), 3) if radii else None,
         "turns_within_min_radius": all(r >= v.min_turn_radius_m - 1e-6 for r in radii),
+        "headland_pass_min_radius_m": round(min(pass_radii), 3) if pass_radii else None,
         "path_length_m": round(plan.path.length_m, 1),
         "estimated_time_s": round(route.working_m / speed + route.non_working_m / turn_speed, 1),
         "speed_kmh": plan.params.speed_kmh,
         "planning_time_s": round(seconds, 3),
+        "planning_cpu_s": round(cpu_s, 3),
     }

@@ -42,6 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--headland", choices=["first", "last"], default="first",
                         help="drive the headland passes first or last")
     parser.add_argument("--speed-kmh", type=float, default=8.0, help="speed for the time estimate")
+    parser.add_argument("--origin", metavar="LAT,LON[,ALT]",
+                        help="local frame origin: the vehicle's GNSS origin (default: --config's [gnss] origin, "
+                             "else the first boundary vertex; the mission stores it)")
     parser.add_argument("--field-id", help="ISOXML: the PFD id or designator (default the first with a boundary)")
     parser.add_argument("--mission-id", help="mission id (default the field's name)")
     parser.add_argument("--baseline", action="store_true",
@@ -67,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
                                headland_order=args.headland, speed_kmh=args.speed_kmh)
         if args.baseline:
             params = baseline_params(params)
-        field = load_boundary(args.boundary, args.field_id)
+        field = load_boundary(args.boundary, args.field_id, _origin(args))
         plan = plan_coverage(field, vehicle, params)
         files = write_outputs(plan, args.out, args.mission_id or field.name, png=not args.no_png)
     except ServiceError as err:
@@ -75,6 +78,29 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     print(json.dumps({"files": files, "metrics": plan.metrics}, indent=2))
     return EXIT_OK
+
+
+def _origin(args: argparse.Namespace):
+    import math
+
+    from rowpilot.protocol.geodesy import LocalFrame
+    from rowpilot.services.runtime.errors import ConfigError
+
+    if args.origin:
+        try:
+            parts = [float(p) for p in args.origin.split(",")]
+            if len(parts) not in (2, 3):
+                raise ValueError("expected LAT,LON or LAT,LON,ALT")
+            return LocalFrame(parts[0], parts[1], parts[2] if len(parts) == 3 else 0.0)
+        except ValueError as err:
+            raise ConfigError(f"--origin {args.origin!r}: {err}") from err
+    if getattr(args, "config", None):
+        from rowpilot.services.runtime.config import load_vehicle_config
+
+        g = load_vehicle_config(FilePath(args.config)).gnss
+        if math.isfinite(g.origin_lat_deg) and math.isfinite(g.origin_lon_deg):
+            return LocalFrame(g.origin_lat_deg, g.origin_lon_deg, g.origin_alt_m)
+    return None
 
 
 def _vehicle(args: argparse.Namespace, spec_type):
