@@ -58,3 +58,37 @@ async def test_gnss_service_writes_gnss_rtcm_to_the_receiver(tmp_path, router_en
     finally:
         bus.close()
         dev.close()
+
+
+@pytest.mark.integration
+async def test_rtcm_serial_to_the_receiver_through_gnss(tmp_path, router_endpoint, processes) -> None:
+    """A radio modem (a pty here) -> rowpilot rtcm-serial -> gnss/rtcm ->
+    rowpilot gnss -> the rover's port: the same frames, garbage between them
+    dropped; gnss/corrections says serial and streaming."""
+    radio, rover = PtyDevice(tmp_path / "ttyRADIO"), PtyDevice(tmp_path / "ttyGNSS")
+    keys = KeySpace("rtcmserial")
+    bus = await ZenohBus.connect(ZenohSettings(connect=(router_endpoint,)))
+    try:
+        diag = bus.subscribe(keys.diagnostics("gnss"), maxsize=8)
+        reports = bus.subscribe(keys.key(Signal.GNSS_CORRECTIONS), maxsize=64)
+        processes.rowpilot("gnss", "--vehicle", keys.vehicle, "--port", str(rover.link), "--connect",
+                           router_endpoint, "--log-level", "WARNING")
+        processes.rowpilot("rtcm-serial", "--vehicle", keys.vehicle, "--port", str(radio.link), "--baud", "57600",
+                           "--connect", router_endpoint, "--log-level", "WARNING")
+        await asyncio.wait_for(diag.get(), 20)
+        sent = [frame(1005, 17), frame(1074, 100, 1), frame(1124, 80, 2)]
+        framer, got = RtcmFramer(), []
+        deadline = time.monotonic() + 20
+        while len(got) < 6 and time.monotonic() < deadline:
+            radio.write(b"\x00noise\xd3\x00" + b"".join(sent))
+            await asyncio.sleep(0.2)
+            got += framer.feed(rover.read_available())
+        assert len(got) >= 6 and set(got) == set(sent) and framer.stats.garbage_bytes == 0
+        report = None
+        while report is None or report.state != "streaming":
+            report = m.decode((await asyncio.wait_for(reports.get(), 10)).payload, m.GnssCorrections)
+        assert report.source == "serial" and report.frames >= 3 and report.age_s < 2.0
+    finally:
+        bus.close()
+        radio.close()
+        rover.close()
