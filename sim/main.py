@@ -119,6 +119,10 @@ def run(args: argparse.Namespace) -> int:
         setup_logging(args.log_level)
         log.error("--hold-until-up: the vehicle config names no [launch] services to wait for")
         return EXIT_CONFIG
+    if settings.kind is VehicleKind.ISOBUS:
+        from rowpilot.sim.isobus_realtime import run_isobus
+
+        return run_service("sim", args, lambda ctx: run_isobus(ctx, settings, args.device_dir, hold), config=cfg)
     if settings.kind is VehicleKind.WHEELED:
         from rowpilot.sim.wheeled_realtime import run_wheeled
 

@@ -17,7 +17,8 @@ this is only the asyncio shell around it:
   as :class:`SlcanAdapterState` decides; frames for the bus go to
   ``on_frame(arbitration_id, data, now)`` (only standard data frames: the bus has only
   the ECU on it, whose acceptance filter takes standard IDs; other frames are
-  acknowledged and counted).
+  acknowledged and counted). With ``extended=True`` (an ISOBUS: 29-bit J1939
+  identifiers) it is the other way round, and :meth:`send` sends extended frames.
 * :meth:`send` delivers a bus frame to the host while the channel is open at the bus's
   bitrate. Writes never block the loop: what the pty cannot take is buffered up to
   ``max_pending_bytes``, beyond that frames are dropped and the DATA_OVERRUN flag is
@@ -74,8 +75,10 @@ class SlcanPtyAdapter:
         clock: Callable[[], float] = time.monotonic,
         max_pending_bytes: int = 16_384,
         history_length: int = 256,
+        extended: bool = False,
     ) -> None:
         self._on_frame = on_frame
+        self._extended = extended
         self._clock = clock
         self._max_pending = max_pending_bytes
         self._parser = SlcanAdapterParser()
@@ -186,7 +189,7 @@ class SlcanPtyAdapter:
             opened.clear()
 
     def _deliver(self, frame: CanFrame, now: float) -> None:
-        if frame.extended or frame.remote:
+        if frame.extended is not self._extended or frame.remote:
             self._stats = replace(self._stats, frames_ignored=self._stats.frames_ignored + 1)
             return
         self._stats = replace(self._stats, frames_to_bus=self._stats.frames_to_bus + 1)
@@ -199,7 +202,7 @@ class SlcanPtyAdapter:
         cannot receive it now (channel closed or at another bitrate) or it was dropped."""
         if self._master < 0:
             return False
-        frame = CanFrame(arbitration_id, bytes(data))
+        frame = CanFrame(arbitration_id, bytes(data), self._extended)
         line = self._state.frame_to_host(frame, int(self._clock() * 1000.0))
         if line is None:
             self._stats = replace(self._stats, frames_not_delivered=self._stats.frames_not_delivered + 1)
