@@ -21,7 +21,6 @@ class Command:
 COMMANDS: tuple[Command, ...] = (
     Command("gnss", "rowpilot.services.gnss.main", "GNSS NMEA reader: publishes gnss/fix and gnss/heading"),
     Command("ntrip", "rowpilot.services.ntrip.main", "NTRIP client: RTCM corrections on gnss/rtcm, state on gnss/corrections"),
-    Command("ntrip", "rowpilot.services.ntrip.main", "NTRIP client: RTCM corrections on gnss/rtcm, state on gnss/corrections"),
     Command("rtcm-serial", "rowpilot.services.rtcm_serial.main",
             "RTCM corrections from a serial port (radio modem, base receiver) onto gnss/rtcm"),
     Command("compass", "rowpilot.services.compass.main", "compass reader (PNI TCM or NMEA): publishes compass/attitude"),

@@ -54,11 +54,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --ntrip-caster: corrections older than this drop the receiver to RTK float")
     parser.add_argument("--corrections-convergence", type=float, default=5.0, metavar="S",
                         help="with --ntrip-caster: fresh corrections for this long bring float back to fixed")
-    parser.add_argument("--ntrip-caster", type=int, default=0, metavar="PORT",
-                        help="run the NTRIP caster emulator on 127.0.0.1:PORT (mountpoint SIM, RTCM 1005 + MSM4 "
-                             "at 1 Hz); the receiver then holds RTK fixed only with fresh corrections")
-    parser.add_argument("--corrections-max-age", type=float, default=5.0, metavar="S",
-                        help="with --ntrip-caster: corrections older than this drop the receiver to RTK float")
     parser.add_argument("--device-dir", type=Path, default=None,
                         help="also make stable symlinks <DIR>/gnss, compass, steering to the ptys")
 
@@ -88,10 +83,6 @@ def _settings(cfg: VehicleConfig, args: argparse.Namespace) -> SimSettings:
         raise ConfigError(f"--corrections-max-age {args.corrections_max_age}: must be within 0.5..60 s")
     if not 0.0 <= args.corrections_convergence <= 300.0:
         raise ConfigError(f"--corrections-convergence {args.corrections_convergence}: must be within 0..300 s")
-    if not 0 <= args.ntrip_caster <= 65535:
-        raise ConfigError(f"--ntrip-caster {args.ntrip_caster}: a TCP port, 1..65535 (0: none)")
-    if not 0.5 <= args.corrections_max_age <= 60.0:
-        raise ConfigError(f"--corrections-max-age {args.corrections_max_age}: must be within 0.5..60 s")
     origin_lat = 39.9 if math.isnan(g.origin_lat_deg) else g.origin_lat_deg
     origin_lon = 116.3 if math.isnan(g.origin_lon_deg) else g.origin_lon_deg
     return SimSettings(kind=cfg.kind, seed=args.seed, speed_mps=args.speed_kmh / 3.6, start_east_m=east,

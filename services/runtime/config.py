@@ -330,15 +330,6 @@ class SupervisorConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     # engage_max_correction_age_s; an alarm past correction_alarm_age_s.
     engage_max_correction_age_s: Annotated[float, Meta(gt=0.0, le=60.0)] = 5.0
     correction_alarm_age_s: Annotated[float, Meta(gt=0.0, le=120.0)] = 10.0
-    # Engage only on a fix from enough satellites with a good geometry (an RTK
-    # fixed solution needs 5; HDOP above ~2.5 means poorly spread satellites).
-    engage_min_sats: Annotated[int, Meta(ge=4, le=64, description="a 3D fix needs 4 satellites")] = 5
-    engage_max_hdop: Annotated[float, Meta(gt=0.0, le=20.0)] = 2.5
-    # Corrections (RTCM over NTRIP, a radio, a base): engage only when the
-    # receiver's correction age (GGA) or, without it, gnss/corrections' is below
-    # engage_max_correction_age_s; an alarm past correction_alarm_age_s.
-    engage_max_correction_age_s: Annotated[float, Meta(gt=0.0, le=60.0)] = 5.0
-    correction_alarm_age_s: Annotated[float, Meta(gt=0.0, le=120.0)] = 10.0
 
     def __post_init__(self) -> None:
         # Rules across keys.
@@ -396,45 +387,6 @@ class RtcmSerialConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, 
     port: str = ""
     baud: Annotated[int, Meta(gt=0, description="a baud rate")] = 57600
     stall_timeout_s: Annotated[float, Meta(ge=1.0, le=120.0)] = 10.0
-        if self.engage_max_correction_age_s > self.correction_alarm_age_s:
-            raise InvalidValue("engage_max_correction_age_s", self.engage_max_correction_age_s,
-                               f"at most supervisor.correction_alarm_age_s = {self.correction_alarm_age_s!r}")
-
-
-class NtripConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
-    """``rowpilot ntrip`` (docs/ntrip.md): RTCM corrections from an NTRIP caster.
-
-    ``caster``: HOST:PORT ("" = none configured). ``mountpoint``: the stream; with
-    ``nearest`` the sourcetable's nearest RTCM 3 stream to the vehicle's fix is
-    taken instead (when ``mountpoint`` is empty, or always). ``revision``: 1
-    (HTTP/1.0-style, GGA in the body) or 2 (HTTP/1.1 chunked, ``Ntrip-GGA``
-    header). ``gga_interval_s``: GGA upload from the latest fix (VRS casters drop
-    clients that send none; 0 = never). ``stall_timeout_s``: no bytes this long
-    reconnects. Reconnects back off from ``backoff_initial_s`` to
-    ``backoff_max_s``; after ``failures_before_slow`` failures in a row never
-    faster than every ``slow_retry_s`` (public casters ban fast reconnects).
-    """
-
-    caster: Annotated[str, Meta(pattern=r"^$|^\S+:\d{1,5}$", description="HOST:PORT, e.g. caster.example:2101")] = ""
-    mountpoint: Annotated[str, Meta(pattern=r"^[^\s/?#]*$", description="a mountpoint name (no blanks, / ? #)")] = ""
-    nearest: bool = False
-    user: str = ""
-    password: str = ""
-    tls: bool = False
-    tls_ca_file: str = ""  # "" = the system's certificate authorities
-    revision: Annotated[int, Meta(ge=1, le=2, description="1 or 2")] = 2
-    gga_interval_s: Annotated[float, Meta(ge=0.0, le=600.0)] = 10.0
-    stall_timeout_s: Annotated[float, Meta(ge=1.0, le=120.0)] = 10.0
-    connect_timeout_s: Annotated[float, Meta(ge=0.5, le=60.0)] = 10.0
-    backoff_initial_s: Annotated[float, Meta(ge=0.1, le=60.0)] = 1.0
-    backoff_max_s: Annotated[float, Meta(ge=10.0, le=600.0, description="public casters ban fast reconnects")] = 60.0
-    failures_before_slow: Annotated[int, Meta(ge=1, le=20)] = 3
-    slow_retry_s: Annotated[float, Meta(ge=10.0, le=600.0, description="at least 10 s")] = 10.0
-
-    def __post_init__(self) -> None:
-        if self.backoff_initial_s > self.backoff_max_s:
-            raise InvalidValue("backoff_initial_s", self.backoff_initial_s,
-                               f"at most ntrip.backoff_max_s = {self.backoff_max_s!r}")
 
 
 class LaunchConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
@@ -501,7 +453,6 @@ class VehicleConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_
     security: SecurityConfig = SecurityConfig()
     ntrip: NtripConfig = NtripConfig()
     rtcm_serial: RtcmSerialConfig = RtcmSerialConfig()
-    ntrip: NtripConfig = NtripConfig()
     web: WebConfig = WebConfig()
 
 
