@@ -548,3 +548,30 @@ async def test_the_picker_lists_every_vehicle_and_each_page_shows_its_choice():
     first.vehicle = "v9"  # gone or never seen: the default again
     hub.push(clock.t)
     assert json.loads(first.take()[-1])["state"]["vehicle"] == "v1"
+
+
+def test_without_a_router_the_pages_say_so():
+    clock = Clock()
+    cfg = default_vehicle_config("v1")
+    hub = server.Hub(WebConfig(password="cab-password"), "v1", server._outline_factory(cfg), clock=clock)
+    hub.endpoint = "tcp/127.0.0.1:7447"
+    page = server.Page(_Ws(), None, None)
+    hub.pages.add(page)
+    hub.push(clock.t)
+    doc = json.loads(page.take()[-1])
+    assert doc["server"]["connected"] is False and doc["server"]["endpoint"] == "tcp/127.0.0.1:7447"
+    assert doc["state"]["vehicle"] == "v1" and not doc["state"]["reachable"]
+    assert doc["controls"]["engage"]["reason"] == "log in to engage"
+
+
+def test_web_exits_2_when_its_port_is_taken(tmp_path):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        out = subprocess.run([sys.executable, "-m", "rowpilot", "web", "--http", f"127.0.0.1:{port}",
+                              "--connect", "tcp/127.0.0.1:9"], capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2, out.stderr
+    assert f"cannot listen on 127.0.0.1:{port}" in out.stderr
