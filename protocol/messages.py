@@ -464,9 +464,62 @@ SIGNAL_TYPES: Final[dict[Signal, type[msgspec.Struct]]] = {
 
 T = TypeVar("T", bound=msgspec.Struct)
 
+# -- what decode accepts at most ------------------------------------------------------------
+
+MAX_PAYLOAD_BYTES: Final = 64 * 1024
+"""Payload cap of every message type but those in :data:`PAYLOAD_LIMITS`. The
+largest ordinary message (a busy service's Diagnostics, a SupervisorEvent) is a
+few KiB; a sensor or command message a few hundred bytes."""
+
+PAYLOAD_LIMITS: Final[dict[type, int]] = {
+    # nav/plan carries the whole mission for monitors: about 3.3 KB per wheeled
+    # row (its two ends and an omega turn drawn every 5 deg), 0.35 KB per tracked
+    # row; 4 MiB holds some 1200 wheeled rows (a field 3.6 km wide at 3 m).
+    NavPlan: 4 * 1024 * 1024,
+}
+
+MAX_DEPTH: Final = 32
+"""Nesting cap (objects and arrays, checked before JSON decoding). The deepest
+message is NavPlan's ``{"segments": [{"points": [[e, n]]}]}``, 4 levels; msgspec
+recurses once per level (unknown fields included, which it skips recursively),
+so a payload nested about 1000 deep would raise RecursionError inside it."""
+
 _ENCODER = msgspec.json.Encoder()
 _DECODERS: dict[type, msgspec.json.Decoder] = {}
 _PATH_RE = re.compile(r"^(?P<reason>.*?)(?: - at `(?P<path>[^`]*)`)?$", re.DOTALL)
+_NOT_STRUCTURE = bytes(b for b in range(256) if b not in b'"[]{}')
+
+
+def payload_limit(msg_type: type) -> int:
+    """The largest payload :func:`decode` accepts as ``msg_type``, in bytes."""
+    return PAYLOAD_LIMITS.get(msg_type, MAX_PAYLOAD_BYTES)
+
+
+def nesting_exceeds(data: bytes, limit: int = MAX_DEPTH) -> bool:
+    """Whether the JSON text ``data`` nests objects/arrays deeper than ``limit``
+    (brackets inside strings do not count). Brackets that do not pair up within
+    ``limit`` levels count as too deep: such a payload is not valid JSON anyway.
+
+    Without recursion and at C speed: a payload with at most ``limit`` opening
+    brackets cannot be too deep (every message but a big nav/plan). Otherwise the
+    escaped backslashes and quotes go (left to right, as JSON lexes them), then
+    everything but quotes and brackets; the pieces between quote pairs are the
+    strings' contents, dropped; each pass then removes one level of innermost pairs."""
+    if data.count(b"[") + data.count(b"{") <= limit:
+        return False
+    if b"\\" in data:
+        data = data.replace(b"\\\\", b"").replace(b'\\"', b"")
+    skeleton = data.translate(None, _NOT_STRUCTURE)
+    brackets = b"".join(skeleton.split(b'"')[::2])
+    for _ in range(limit):
+        if not brackets:
+            return False
+        # "." keeps a removed pair from making a new one in the same pass ("{[]}").
+        shorter = brackets.replace(b"[]", b".").replace(b"{}", b".").translate(None, b".")
+        if len(shorter) == len(brackets):
+            break  # nothing pairs up: unbalanced
+        brackets = shorter
+    return b"[" in brackets or b"{" in brackets
 
 
 def encode(msg: msgspec.Struct) -> bytes:
@@ -477,21 +530,43 @@ def encode(msg: msgspec.Struct) -> bytes:
 def decode(payload: bytes | bytearray | memoryview, msg_type: type[T], key: str = "") -> T:
     """Decode and validate ``payload`` as ``msg_type``.
 
-    Raises :class:`MessageDecodeError` naming ``key`` and the offending field.
+    Total: whatever the bytes, it returns a valid message or raises
+    :class:`MessageDecodeError` naming ``key`` and the offending field, and
+    nothing else. A payload over :func:`payload_limit` or nested deeper than
+    :data:`MAX_DEPTH` is refused before the JSON decoder sees it; any other
+    exception of decoding (RecursionError, MemoryError, ...) is translated too.
     """
-    decoder = _DECODERS.get(msg_type)
-    if decoder is None:
-        decoder = _DECODERS[msg_type] = msgspec.json.Decoder(msg_type)
     where = key or msg_type.__name__
+    if isinstance(payload, (bytes, str)):
+        data = payload
+    elif isinstance(payload, (bytearray, memoryview)):
+        data = bytes(payload)
+    else:
+        raise MessageDecodeError(where, "$", f"payload is {type(payload).__name__}, not bytes")
+    limit = payload_limit(msg_type)
+    if len(data) > limit:
+        raise MessageDecodeError(where, "$", f"payload of {len(data)} bytes is over the {limit}-byte limit "
+                                             f"of {msg_type.__name__}")
     try:
-        return decoder.decode(payload)
+        too_deep = nesting_exceeds(data.encode("utf-8", "replace") if isinstance(data, str) else data)
+    except Exception as err:  # noqa: BLE001 - decode is total
+        raise MessageDecodeError(where, "$", f"cannot scan the payload: {type(err).__name__}: {err}") from err
+    if too_deep:
+        raise MessageDecodeError(where, "$", f"nested deeper than {MAX_DEPTH} levels (or unbalanced brackets)")
+    try:
+        decoder = _DECODERS.get(msg_type)
+        if decoder is None:
+            decoder = _DECODERS[msg_type] = msgspec.json.Decoder(msg_type)
+        return decoder.decode(data)
     except msgspec.ValidationError as err:
         reason, field = _split_msgspec_error(str(err))
         raise MessageDecodeError(where, field, reason) from err
     except msgspec.DecodeError as err:
         raise MessageDecodeError(where, "$", f"not valid JSON: {err}") from err
-    except (TypeError, ValueError) as err:  # e.g. a str payload instead of bytes
-        raise MessageDecodeError(where, "$", str(err)) from err
+    except RecursionError as err:  # the depth check above makes this unreachable; kept as the backstop
+        raise MessageDecodeError(where, "$", "nested too deep to decode") from err
+    except Exception as err:  # noqa: BLE001 - MemoryError, TypeError, ...: decode is total
+        raise MessageDecodeError(where, "$", f"{type(err).__name__}: {err}") from err
 
 
 def decode_signal(signal: Signal, payload: bytes | bytearray | memoryview, key: str = "") -> msgspec.Struct:

@@ -124,7 +124,7 @@ def json_schema(msg_type: type[msgspec.Struct]) -> bytes:
 def _is_json(payload: bytes) -> bool:
     try:
         msgspec.json.decode(payload)
-    except msgspec.DecodeError:
+    except (msgspec.DecodeError, RecursionError):  # a payload nested ~1000 deep recurses in msgspec
         return False
     return True
 
