@@ -55,6 +55,7 @@ async def tractor_loop(clock, assembly: IsobusAssembly, adapter: SlcanPtyAdapter
             if on_skip is not None:
                 on_skip(int((now - t_sim) / dt))
             t_sim = now
+        adapter.poll()  # frames that came while this loop was held off count before any timeout
         while t_sim <= now:
             send(adapter, assembly.step(t_sim))
             if compass is not None:

@@ -160,6 +160,12 @@ class SlcanPtyAdapter:
 
     # -- host -> bus ---------------------------------------------------------------------
 
+    def poll(self) -> None:
+        """Take what the host has written by now (a device loop that was held off
+        reads its input before it judges a timeout, as firmware would)."""
+        if self._master >= 0:
+            self._on_readable()
+
     def _on_readable(self) -> None:
         try:
             data = os.read(self._master, _READ_CHUNK)

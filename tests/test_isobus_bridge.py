@@ -1,7 +1,10 @@
 """rowpilot bridge-isobus in process, on python-can's virtual bus, against the emulated
 steer-ready tractor (sim/isobus_tractor.py); this test plays supervisor and steering.
 
-Real processes on slcan are tests/test_isobus_process.py.
+Real processes on slcan (GSC period, a withheld grant, operator override, a lost
+address contest, a killed bridge) are tests/test_isobus_process.py; here what is
+easier to arrange in process: a machine that keeps asking for a reset, a machine
+that stops taking our commands, contests and requests.
 """
 
 from __future__ import annotations
@@ -183,7 +186,14 @@ class Rig:
 
 @contextlib.asynccontextmanager
 async def rig(params: SteerReadyParams | None = None, **changes):
-    r = Rig(bridge_config(f"isobus-{uuid.uuid4().hex}", **changes), params or SteerReadyParams())
+    """Bridge and machine share this loop: a loaded machine that holds the loop off
+    for 200 ms would time both out, so in process both are more patient (the 200 ms
+    are tests/test_isobus_process.py's)."""
+    changes.setdefault("machine_timeout_s", 0.5)
+    params = params or SteerReadyParams()
+    if params.command_timeout_s == SteerReadyParams().command_timeout_s:
+        params = replace(params, command_timeout_s=0.6)
+    r = Rig(bridge_config(f"isobus-{uuid.uuid4().hex}", **changes), params)
     try:
         yield r
     finally:
@@ -219,56 +229,6 @@ async def test_claims_its_address_before_sending_anything_and_steers_under_a_gra
         status = r.statuses()[-1]
         assert status.mode is m.Mode.AUTO and status.curvature_1pm == pytest.approx(CURVATURE, abs=0.005)
         assert status.machine_ready and status.faults == [] and status.nonce is not None
-
-
-async def test_gsc_every_100_ms():
-    async with rig() as r:
-        await r.engage(seq=1)
-        await r.keep_granted(1, 1.2)
-        times = [t for t, can_id, _ in r.side.frames if g.decode_id(can_id).pgn == g.PGN_GSC][-11:]
-        periods = sorted(b - a for a, b in zip(times, times[1:]))
-        assert abs(periods[len(periods) // 2] - 0.1) < 0.005, periods  # the grid; a loaded machine adds jitter
-        assert abs(sum(periods) / len(periods) - 0.1) < 0.01, periods  # drift-free: no lost time
-
-
-async def test_withheld_grant_gives_not_intended_within_200_ms():
-    async with rig() as r:
-        await r.engage(seq=1)
-        await r.keep_granted(1, 0.3)
-        stopped_at = r.last_grant_at
-        # The command stays fresh: only the grant stops.
-        end = time.monotonic() + 0.5
-        while time.monotonic() < end:
-            r.command()
-            await asyncio.sleep(0.02)
-        gscs = [(t, g.decode_gsc(d)) for t, can_id, d in r.side.frames if g.decode_id(can_id).pgn == g.PGN_GSC]
-        first_not = next(t for t, gsc in gscs if t > stopped_at and gsc.status is CurvatureCommandStatus.NOT_INTENDED)
-        assert first_not - stopped_at < 0.2 + 0.01 + SLACK_S  # the 10 ms watch, not the 100 ms grid
-        assert all(gsc.status is CurvatureCommandStatus.NOT_INTENDED for t, gsc in gscs if t > first_not)
-        assert r.side.tractor.state is TractorState.READY  # an ordinary disengagement, no exit
-
-
-async def test_operator_override_trips_at_once_then_reset_and_a_new_engagement():
-    async with rig() as r:
-        await r.engage(seq=1)
-        await r.keep_granted(1, 0.3)
-        r.side.exit_gmi_at = None
-        r.side.driver_torque_nm = 5.0
-        await wait_for(lambda: r.side.exit_gmi_at is not None)
-        exit_at = r.side.exit_gmi_at
-        r.side.driver_torque_nm = 0.0
-        await r.keep_granted(1, 0.4)  # the tripped engagement stays tripped
-        gscs = [(t, g.decode_gsc(d)) for t, can_id, d in r.side.frames if g.decode_id(can_id).pgn == g.PGN_GSC]
-        after = [gsc for t, gsc in gscs if t > exit_at + 0.05]
-        assert after and all(gsc.status is CurvatureCommandStatus.NOT_INTENDED for gsc in after)
-        first_not = next(t for t, gsc in gscs if t > exit_at and gsc.status is CurvatureCommandStatus.NOT_INTENDED)
-        assert first_not - exit_at < 0.02 + SLACK_S  # from the GMI's callback, not the next GSC
-        tripped = [s for s in r.statuses() if "operator_override" in s.faults]
-        assert tripped and "bridge tripped: machine requests a reset" in tripped[0].alarm
-        assert r.side.tractor.state is TractorState.READY  # the reset was done by the "not intended"
-        assert r.side.tractor.exit_reason == g.ExitReason.ALL_CLEAR
-        gsc = await r.engage(seq=3)
-        assert gsc.status is CurvatureCommandStatus.INTENDED
 
 
 async def test_reset_handshake_is_honoured_while_the_machine_asks():

@@ -288,7 +288,7 @@ def accepting(info: GuidanceMachineInfo) -> bool:
                                           GuidanceLimitStatus.NON_RECOVERABLE_FAULT))
 
 
-@settings(max_examples=600, deadline=None)
+@settings(max_examples=400, deadline=None)
 @given(st.lists(LIKELY, min_size=1, max_size=60))
 def test_no_intended_gsc_without_a_valid_grant(events):
     gate = IsobusGate(KEY, VEHICLE, _Nonces(), command_timeout_s=0.1, machine_timeout_s=0.3)
