@@ -128,7 +128,12 @@ def test_demo_refuses_a_bad_field(tmp_path):
 
     bad = tmp_path / "bad.geojson"
     bad.write_text('{"type": "Polygon", "coordinates": [[[116.3, 39.9], [116.3001, 39.9], [116.3, 39.9]]]}')
-    proc = subprocess.run([sys.executable, "-m", "rowpilot", "demo", "--field", str(bad), "--out", str(tmp_path / "o")],
-                          capture_output=True, text=True, timeout=120)
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    proc = subprocess.run([sys.executable, "-m", "rowpilot", "demo", "--field", str(bad), "--out", str(tmp_path / "o"),
+                           "--listen", f"tcp/127.0.0.1:{port}"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert "bad.geojson: geometry: a polygon needs at least 3 distinct points" in proc.stderr

@@ -52,7 +52,8 @@ from rowpilot.protocol.messages import VehicleKind
 from rowpilot.services.navigator.curves import arc_chain
 from rowpilot.services.navigator.paths import Path, PathSegment, Segment, SegmentKind
 from rowpilot.services.planner.boundary import Field, _parts
-from rowpilot.services.planner.turns import Builder, TurnKind, dubins, swath_turn, turn_kind_for, turn_length
+from rowpilot.services.planner.turns import (Builder, TurnKind, dubins, omega_depth, swath_turn, turn_kind_for,
+                                            turn_length)
 from rowpilot.services.runtime.errors import ServiceError
 
 __all__ = ["CoverageError", "CoveragePlan", "PlannerParams", "Swath", "VehicleSpec", "baseline_params",
@@ -77,6 +78,10 @@ class VehicleSpec:
     working_width_m: float
     min_turn_radius_m: float
     pivot_offset_m: float = 2.0  # tracked: lead-out beyond the swath end before a pivot
+    # Wheeled: a straight where an omega turn reverses its curvature (the wheels swing lock to
+    # lock there: 1.1 rad at the ECU's 0.576 rad/s is 1.9 s, 4 m at 8 km/h; without it the
+    # tractor runs 0.5 m wide and trips the safe distance in the lockstep simulator).
+    reversal_gap_m: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "kind", VehicleKind(self.kind))
@@ -84,15 +89,17 @@ class VehicleSpec:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise CoverageError(f"vehicle: {name} = {v!r} must be a positive number")
-        if not (math.isfinite(self.pivot_offset_m) and self.pivot_offset_m >= 0.0):
-            raise CoverageError(f"vehicle: pivot_offset_m = {self.pivot_offset_m!r} must not be negative")
+        for name in ("pivot_offset_m", "reversal_gap_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v <= 50.0):
+                raise CoverageError(f"vehicle: {name} = {v!r} must be in [0, 50] m")
 
     @classmethod
     def default(cls, kind: VehicleKind) -> VehicleSpec:
         """Tracked orchard sprayer: 5 m rows, pivots on R = 0.5 m; wheeled: 6 m boom, r = 4.5 m."""
         if VehicleKind(kind) is VehicleKind.TRACKED:
             return cls(VehicleKind.TRACKED, 5.0, 0.5, 2.0)
-        return cls(VehicleKind.WHEELED, 6.0, 4.5)
+        return cls(VehicleKind.WHEELED, 6.0, 4.5, reversal_gap_m=3.0)
 
     @property
     def tracked(self) -> bool:
@@ -555,7 +562,8 @@ def _turn_len(end, ang, start, vehicle: VehicleSpec) -> float:
     kind = _turn_kind(vehicle, lateral)
     if vehicle.tracked:  # the pivot link runs straight between the two lead-out points
         return 2.0 * vehicle.pivot_offset_m + math.hypot(lateral, along)
-    return abs(along) + turn_length(lateral, vehicle.min_turn_radius_m, kind, vehicle.pivot_offset_m)
+    return abs(along) + turn_length(lateral, vehicle.min_turn_radius_m, kind, vehicle.pivot_offset_m,
+                                    vehicle.reversal_gap_m)
 
 
 def _patterns(n: int, params: PlannerParams, vehicle: VehicleSpec) -> list[tuple[str, list[int]]]:
@@ -661,7 +669,7 @@ def _drive_cell(route: _Route, lines, cell_id: int, strips_idx: list[int], optio
                 if vehicle.tracked:
                     offsets = (transits.lead_room(pose[:2], pose[2]), transits.lead_room(s, ang + math.pi))
                 segs = swath_turn(pose[:2], pose[2], s, kind, vehicle.min_turn_radius_m, vehicle.pivot_offset_m,
-                                  pivot_offsets=offsets)
+                                  pivot_offsets=offsets, reversal_gap_m=vehicle.reversal_gap_m)
                 if not transits.inside(segs):
                     # Round an obstacle's side, or an edge too close: a transit (Dubins or visibility).
                     segs = transits.path(pose, (*s, ang))
@@ -771,8 +779,7 @@ def _turn_need_m(vehicle: VehicleSpec, params: PlannerParams) -> float:
     if w >= 2.0 * r:
         return r + 0.5
     # Skip patterns keep one omega per cell (where one residue hands over to the next).
-    beta = math.acos(min(1.0, (w + 2.0 * r) / (4.0 * r)))
-    return r + 2.0 * r * math.sin(beta) + 0.5
+    return omega_depth(w, r, vehicle.reversal_gap_m) + 0.5
 
 
 def _angles(inner, params: PlannerParams, vehicle: VehicleSpec) -> list[float]:

@@ -101,7 +101,9 @@ def write_png(plan: CoveragePlan, file: str | FilePath, baseline: CoveragePlan |
         xs, ys = zip(*_seg_points(seg))
         ax.plot(xs, ys, color=colours[seg.kind], lw=0.9 if seg.kind is SegmentKind.ROW else 0.7)
     m = plan.metrics
-    ax.set_title(f"{plan.field.name}: {m.get('swaths')} swaths at {m.get('swath_heading_deg')} deg, "
+    heading = m.get("swath_heading_deg")
+    lines = f"at {heading} deg" if heading is not None else "(curved passes)"
+    ax.set_title(f"{plan.field.name}: {m.get('swaths')} swaths {lines}, "
                  f"{m.get('pattern')}, covered {100 * m.get('covered_fraction', 0):.2f} %\n"
                  f"working {m.get('working_length_m')} m, non-working {m.get('non_working_length_m')} m, "
                  f"{m.get('turns')} turns", fontsize=9)

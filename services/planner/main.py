@@ -18,7 +18,7 @@ import sys
 from pathlib import Path as FilePath
 
 from rowpilot.protocol.messages import VehicleKind
-from rowpilot.services.runtime.errors import ServiceError
+from rowpilot.services.runtime.errors import ConfigError, ServiceError
 
 log = logging.getLogger(__name__)
 
@@ -26,7 +26,15 @@ EXIT_OK, EXIT_USAGE = 0, 2
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("boundary", help="field boundary: .geojson/.json, .kml, ISOXML TASKDATA.XML or .shp")
+    parser.add_argument("boundary", nargs="?", default=None,
+                        help="field boundary: .geojson/.json, .kml, ISOXML TASKDATA.XML or .shp "
+                             "(optional with --ab-curve: the passes are clipped to it)")
+    parser.add_argument("--ab-curve", metavar="FILE",
+                        help="curved guidance: an AB curve (CSV of waypoints or a GeoJSON line, e.g. a recorded "
+                             "drive) and its offset passes instead of straight swaths")
+    parser.add_argument("--passes-left", type=int, default=0, help="--ab-curve: offset passes left of the curve")
+    parser.add_argument("--passes-right", type=int, default=0, help="--ab-curve: offset passes right of the curve")
+    parser.add_argument("--smooth-m", type=float, default=4.0, help="--ab-curve: smoothing window (m)")
     parser.add_argument("--out", default="rowpilot-plan", help="output directory (default ./rowpilot-plan)")
     parser.add_argument("--vehicle-kind", choices=[k.value for k in VehicleKind], default=None,
                         help="vehicle kind (default: the config's, else wheeled)")
@@ -70,9 +78,14 @@ def run(args: argparse.Namespace) -> int:
                                headland_order=args.headland, speed_kmh=args.speed_kmh)
         if args.baseline:
             params = baseline_params(params)
-        field = load_boundary(args.boundary, args.field_id, _origin(args))
-        plan = plan_coverage(field, vehicle, params)
-        files = write_outputs(plan, args.out, args.mission_id or field.name, png=not args.no_png)
+        if args.ab_curve:
+            plan = _curve_plan(args, vehicle, params, load_boundary)
+        elif args.boundary is None:
+            raise ConfigError("a boundary file (or --ab-curve FILE) is needed")
+        else:
+            field = load_boundary(args.boundary, args.field_id, _origin(args))
+            plan = plan_coverage(field, vehicle, params)
+        files = write_outputs(plan, args.out, args.mission_id or plan.field.name, png=not args.no_png)
     except ServiceError as err:
         print(f"plan: {err}", file=sys.stderr)
         return EXIT_USAGE
@@ -80,11 +93,30 @@ def run(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _curve_plan(args: argparse.Namespace, vehicle, params, load_boundary):
+    from rowpilot.services.planner.guidance import load_ab_curve, plan_ab_curve
+
+    for name in ("passes_left", "passes_right"):
+        if not 0 <= getattr(args, name) <= 200:
+            raise ConfigError(f"--{name.replace('_', '-')} = {getattr(args, name)} must be in 0..200")
+    if not 0.0 <= args.smooth_m <= 100.0:
+        raise ConfigError(f"--smooth-m = {args.smooth_m} must be in [0, 100] m")
+    origin = _origin(args)
+    field = load_boundary(args.boundary, args.field_id, origin) if args.boundary else None
+    frame = origin or (field.origin if field is not None else None)
+    points = load_ab_curve(args.ab_curve, frame)
+    if frame is None:
+        from rowpilot.protocol.geodesy import LocalFrame
+
+        frame = LocalFrame(0.0, 0.0, 0.0)  # a curve in local metres: no geographic origin known
+    return plan_ab_curve(points, frame, vehicle, args.passes_left, args.passes_right, params, field,
+                         args.smooth_m, FilePath(args.ab_curve).stem)
+
+
 def _origin(args: argparse.Namespace):
     import math
 
     from rowpilot.protocol.geodesy import LocalFrame
-    from rowpilot.services.runtime.errors import ConfigError
 
     if args.origin:
         try:
@@ -119,4 +151,4 @@ def _vehicle(args: argparse.Namespace, spec_type):
     base = spec_type.default(kind or VehicleKind.WHEELED)
     return spec_type(base.kind, args.width if args.width is not None else base.working_width_m,
                      args.turn_radius if args.turn_radius is not None else (radius or base.min_turn_radius_m),
-                     base.pivot_offset_m)
+                     base.pivot_offset_m, base.reversal_gap_m)

@@ -202,13 +202,17 @@ def dubins(start: tuple[float, float, float], goal: tuple[float, float, float], 
 
 def swath_turn(end: tuple[float, float], end_angle: float, start: tuple[float, float], kind: TurnKind,
                radius: float, pivot_offset_m: float = 2.0, smooth_m: float = 0.0,
-               pivot_offsets: tuple[float, float] | None = None) -> list[PathSegment]:
+               pivot_offsets: tuple[float, float] | None = None,
+               reversal_gap_m: float = 0.0) -> list[PathSegment]:
     """Segments from the end of a swath (pose) to the start of the next, driven the other way.
 
     Pivot turns link the two lead-out points directly (along the headland, as the
     orchard paper's link runs along its headland), so ends that are not level need
     no extension; ``pivot_offsets`` (lead-out, lead-in) override ``pivot_offset_m``
-    where the headland is shallower.
+    where the headland is shallower. ``reversal_gap_m``: a straight where an omega
+    turn reverses its curvature (the wheels swing from lock to lock there; without
+    it a wheeled vehicle at speed runs wide), :func:`omega_beta` keeps the turn
+    landing on the next swath.
     """
     ux, uy = math.cos(end_angle), math.sin(end_angle)
     dx, dy = start[0] - end[0], start[1] - end[1]
@@ -236,9 +240,11 @@ def swath_turn(end: tuple[float, float], end_angle: float, start: tuple[float, f
         b.line(w - 2.0 * radius, SegmentKind.HEADLAND)
         b.arc(radius, side * half, SegmentKind.TURN, smooth_m)
     else:
-        beta = math.acos(min(1.0, (w + 2.0 * radius) / (4.0 * radius)))
+        beta = omega_beta(w, radius, reversal_gap_m)
         b.arc(radius, -side * beta, SegmentKind.TURN, smooth_m)
+        b.line(reversal_gap_m, SegmentKind.TURN)
         b.arc(radius, side * (math.pi + 2.0 * beta), SegmentKind.TURN, smooth_m)
+        b.line(reversal_gap_m, SegmentKind.TURN)
         b.arc(radius, -side * beta, SegmentKind.TURN, smooth_m)
     if kind is not TurnKind.PIVOT:
         # Re-join the computed geometry and the lead-in exactly (ramped arcs end a few cm off).
@@ -250,21 +256,61 @@ def swath_turn(end: tuple[float, float], end_angle: float, start: tuple[float, f
     return b.segments
 
 
+def _omega_end(w_unused: float, r: float, g: float, beta: float) -> tuple[float, float]:
+    """(lateral, along) of an omega's end from a start at the origin heading +y, the next swath to the right."""
+    b = Builder.at(0.0, 0.0, math.pi / 2.0)
+    b.arc(r, beta)  # away (left)
+    b.line(g)
+    b.arc(r, -(math.pi + 2.0 * beta))
+    b.line(g)
+    b.arc(r, beta)
+    return b.x, b.y
+
+
+def omega_beta(lateral_m: float, radius_m: float, gap_m: float = 0.0) -> float:
+    """The outward angle of an omega turn to a swath ``lateral_m`` away (< 2 r), with straights of
+    ``gap_m`` at both curvature reversals: cos(beta) = (w + 2 r) / (4 r) without gaps, else by bisection."""
+    w, r = abs(lateral_m), radius_m
+    if gap_m <= 0.0:
+        return math.acos(min(1.0, (w + 2.0 * r) / (4.0 * r)))
+    lo, hi = 0.0, math.pi / 2.0  # the end's lateral offset shrinks as beta grows
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if _omega_end(w, r, gap_m, mid)[0] > w:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def omega_depth(lateral_m: float, radius_m: float, gap_m: float = 0.0) -> float:
+    """How far beyond the swath end an omega turn reaches."""
+    beta = omega_beta(lateral_m, radius_m, gap_m)
+    b = Builder.at(0.0, 0.0, math.pi / 2.0)
+    b.arc(radius_m, beta)
+    b.line(gap_m)
+    # The loop's farthest point: its centre plus r along the swath direction.
+    cx = b.x + radius_m * math.sin(b.a) * 1.0
+    cy = b.y - radius_m * math.cos(b.a)
+    return cy + radius_m
+
+
 def turn_kind_for(lateral_m: float, radius_m: float, tracked: bool) -> TurnKind:
     if tracked:
         return TurnKind.PIVOT
     return TurnKind.U_TURN if abs(lateral_m) >= 2.0 * radius_m - 1e-9 else TurnKind.OMEGA
 
 
-def turn_length(lateral_m: float, radius_m: float, kind: TurnKind, pivot_offset_m: float = 2.0) -> float:
+def turn_length(lateral_m: float, radius_m: float, kind: TurnKind, pivot_offset_m: float = 2.0,
+                reversal_gap_m: float = 0.0) -> float:
     """Length of a level turn (no end extension) between swaths ``lateral_m`` apart."""
     w, r = abs(lateral_m), radius_m
     if kind is TurnKind.PIVOT:
         return 2.0 * pivot_offset_m + w
     if kind is TurnKind.U_TURN:
         return math.pi * r + (w - 2.0 * r)
-    beta = math.acos(min(1.0, (w + 2.0 * r) / (4.0 * r)))
-    return r * (math.pi + 4.0 * beta)
+    beta = omega_beta(w, r, reversal_gap_m)
+    return r * (math.pi + 4.0 * beta) + 2.0 * reversal_gap_m
 
 
 def heading_of(angle_rad: float) -> float:
