@@ -1,14 +1,26 @@
 # rowpilot in containers: one container per service, plus the Zenoh router and the
-# simulator standing in for the hardware (docs/design.md, "Deployment").
+# simulator standing in for the hardware (docs/design.md, "Deployment";
+# docs/containers.md maps the layout to a vehicle IPC).
 #
-#   docker-compose -f deploy/docker-compose.yml build
-#   docker-compose -f deploy/docker-compose.yml up            # tracked orchard sprayer
-#   ROWPILOT_VEHICLE=tractor docker-compose -f deploy/docker-compose.yml --profile wheeled \
-#       up router sim gnss navigator steering bridge-can supervisor   # wheeled tractor
+#   deploy/make-sim-certs.sh            # once: the laptop link's throwaway CA and certificate
+#   docker-compose -f deploy/docker-compose.yml -f deploy/docker-compose.laptop.yml build
+#   docker-compose -f deploy/docker-compose.yml -f deploy/docker-compose.laptop.yml up
+#   rowpilot monitor --vehicle orchard1 --zenoh-config deploy/certs/laptop-client.json5 \
+#       --connect tls/127.0.0.1:7448                     # engage from the dashboard
+# The wheeled tractor: ROWPILOT_VEHICLE=tractor ROWPILOT_MISSION=tractor.json
+#   ROWPILOT_SPEED_KMH=5 and `--profile wheeled up router sim gnss navigator steering
+#   bridge-can supervisor`. Offline (no registry, no package index in the build):
+#   sudo deploy/build-base-image.sh, deploy/make-wheelhouse.sh, then build with
+#   ROWPILOT_BASE=rowpilot-base:bookworm.
 #
 # Mission: the navigator reads /etc/rowpilot/missions/$ROWPILOT_MISSION (default
 # mission.json) from the host directory $ROWPILOT_MISSION_DIR (default
-# deploy/missions/); without one it exits 2 (a configuration error).
+# deploy/missions/: the demo's two rows; files readable by uid 10001); without one
+# it exits 2 (a configuration error). Its local frame's origin, $ROWPILOT_ORIGIN
+# (default 39.9,116.3,50, the shipped missions'), is given to the gnss service and
+# the simulator, so that positions and the path share one frame. The simulated
+# vehicle stands at the row's start until every service of the vehicle config's
+# [launch] list is up (sim --hold-until-up), then drives at $ROWPILOT_SPEED_KMH.
 #
 # Zenoh: the router uses the IPC's config (user/password and access control,
 # /etc/rowpilot/zenoh/router-ipc.json5 and users.txt in the image); every service
@@ -16,10 +28,10 @@
 # (in the image under /opt/rowpilot/deploy/), as on the IPC, and its healthcheck
 # with the same file (the router's with clients/router.json5, a read-only login).
 # Each connects to tcp/router:7447 explicitly; multicast scouting is off in every
-# file. The example passwords are fine here: nothing leaves the compose network.
-# The router listens on tcp only here: the TLS laptop link needs certificates
-# (deploy/INSTALL.md); add "--listen tls/0.0.0.0:7448", mount the certificates and
-# publish the port to use it.
+# file. The example passwords are fine here: nothing leaves the compose network,
+# and no port of this file is published. deploy/docker-compose.laptop.yml adds the
+# router's tls listener for the laptop ("monitor" over tls, as on the field
+# network), published on the host's 127.0.0.1 only.
 #
 # Devices: the simulator makes pseudo-terminals (GNSS, compass, RS232 steering
 # controller, slcan CAN adapter of the ECU) and puts stable symlinks to them in
@@ -28,12 +40,24 @@
 # its own: so the sim and the readers also mount one shared devpts instance (the
 # "ptys" volume) on /dev/pts, where the symlinks point.
 #
+# Users: every container runs as the image's rowpilot user (uid/gid 10001); each
+# named volume starts as a copy of the image's folder (owner and mode), so the
+# devices, state and keys volumes belong to that user, keys 0700.
+#
 # Health: each service is healthy while its liveliness token
 # rowpilot/<vehicle>/health/<service> is present and it still publishes its
 # diagnostics (python -m rowpilot.services.health --require-diag).
 #
-# CI validates this file with `docker-compose config` and runs every service's
-# command and healthcheck as a local process (tests/test_deploy.py).
+# Restarts: "on-failure" restarts a container whose process dies (a crash, the OOM
+# killer) at once, then with Docker's back-off; unlike systemd's
+# RestartPreventExitStatus=2 it also retries a configuration error. `docker kill`
+# and `docker stop` are an operator's stops: Docker applies no restart policy
+# after them (docker-kill(1)); `docker-compose start SERVICE` brings it back.
+#
+# CI validates this file with `docker-compose config`, runs every service's
+# command and healthcheck as a local process (tests/test_deploy.py), and runs the
+# whole simulation on a private Docker engine to mission complete
+# (tests/test_compose_docker.py).
 
 x-service: &service
   image: rowpilot:latest

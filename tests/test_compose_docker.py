@@ -29,11 +29,11 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import queue
 import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,7 +45,6 @@ import zenoh
 
 from conftest import REPO, free_port
 from support import docker_engine as de
-from support.certs import make_test_certs
 from rowpilot.protocol import messages as m
 from rowpilot.protocol.keys import KeySpace, Signal
 
@@ -202,42 +201,43 @@ class Compose:
         return {k: v for k, v in out.items() if v}
 
 
-def _laptop_doc(ca: Path, endpoint: str) -> dict[str, Any]:
-    doc = json5.loads((DEPLOY / "zenoh" / "laptop-client.json5").read_text())
-    doc["connect"]["endpoints"] = [endpoint]
-    doc["transport"]["link"]["tls"]["root_ca_certificate"] = str(ca)
-    return doc
-
-
 @contextlib.contextmanager
 def compose_run(engine: de.Engine, tmp: Path, profile: Profile) -> Iterator[tuple[Compose, Path, str]]:
     """``docker-compose up -d`` of ``profile``; always ``down -v`` after, and the
     check that nothing of the project is left."""
-    certs = make_test_certs(tmp / "certs")
-    (tmp / "certs" / "ipc.pem").write_bytes(certs.server_certificate.read_bytes())
-    key = tmp / "certs" / "ipc.key"
-    key.write_bytes(certs.server_private_key.read_bytes())
-    key.chmod(0o600)
-    os.chown(key, APP_UID, -1)  # the router runs as rowpilot (root runs these tests)
-    (tmp / "certs").chmod(0o755)
+    # The user's script: a throwaway CA, the router's certificate for 127.0.0.1 and
+    # the laptop's client file (ipc.key group 10001, the router's user).
+    port = free_port()
+    proc = subprocess.run(["bash", str(DEPLOY / "make-sim-certs.sh"), str(tmp / "certs"), str(port)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
     missions = tmp / "missions"
     missions.mkdir(mode=0o755)
     missions.chmod(0o755)
     shutil.copy(DEPLOY / "missions" / profile.mission, missions / profile.mission)
     (missions / profile.mission).chmod(0o644)
-    port = free_port()
     env = {"ROWPILOT_VEHICLE": profile.vehicle_file, "ROWPILOT_MISSION": profile.mission,
            "ROWPILOT_MISSION_DIR": str(missions), "ROWPILOT_CERTS_DIR": str(tmp / "certs"),
            "ROWPILOT_LAPTOP_PORT": str(port), "ROWPILOT_SPEED_KMH": f"{profile.speed_kmh:g}"}
-    laptop = tmp / "laptop-client.json5"
+    laptop = tmp / "certs" / "laptop-client.json5"
     endpoint = f"tls/127.0.0.1:{port}"
-    laptop.write_text(json.dumps(_laptop_doc(certs.ca_certificate, endpoint)))
+    assert json5.loads(laptop.read_text())["connect"]["endpoints"] == [endpoint]
     compose = Compose(engine, f"rowpilottest{os.getpid()}{profile.vehicle_id}", env, profile.profiles,
                       profile.services, tmp)
     try:
         yield compose, laptop, endpoint
+    except BaseException as err:
+        # The services' own words, before down -v removes them.
+        tail = compose.logs(tail=400)
+        err.add_note("supervisor and navigator, last lines:\n" + "\n".join(
+            [line for line in tail.splitlines() if line.startswith(("supervisor", "navigator"))][-40:]))
+        raise
     finally:
-        compose.logs(tail=200)
+        compose.logs(tail=2000)
+        keep = os.environ.get("ROWPILOT_DOCKER_LOGS")
+        if keep:
+            Path(keep).mkdir(parents=True, exist_ok=True)
+            shutil.copy(tmp / "compose.log", Path(keep) / f"{compose.project}.log")
         compose("down", "-v", "--remove-orphans", "--timeout", "20", check=False)
         left = compose.leftovers()
         assert not left, f"left after docker-compose down -v: {left}"
@@ -249,34 +249,45 @@ def compose_run(engine: de.Engine, tmp: Path, profile: Profile) -> Iterator[tupl
 @dataclass
 class Laptop:
     """A Zenoh client over the published tls port with the laptop's login: the
-    supervisor's mode and events, nav/state, and engage requests."""
+    supervisor's mode and events, nav/state, and the operator, a thread that asks
+    supervisor/engage for auto whenever ``want_auto`` is set and the mode is not
+    auto (as the demo's operator does: a trip on a starved CPU is the supervisor
+    doing its job, and the sooner auto is back the less the vehicle strays in
+    manual; each one is counted)."""
 
     doc: dict[str, Any]
     vehicle: str
-    events: "queue.Queue[tuple[float, m.SupervisorEvent]]" = field(default_factory=queue.Queue)
-    modes: "queue.Queue[tuple[float, m.SupervisorMode]]" = field(default_factory=queue.Queue)
+    want_auto: bool = False
     done_at: float | None = None
     nav: m.NavState | None = None
     mode: m.SupervisorMode | None = None
+    accepted: list[float] = field(default_factory=list)  # time.time() of each accepted request
+    last_reply: str = "no reply"
 
     def __post_init__(self) -> None:
         self.keys = KeySpace(self.vehicle)
+        self._lock = threading.Lock()
+        self._switches: list[tuple[float, float, dict[str, Any]]] = []  # (stamp, received, detail)
+        self._stop = threading.Event()
         self.session = zenoh.open(zenoh.Config.from_json5(json.dumps(self.doc)))
         self._subs = [
             self.session.declare_subscriber(self.keys.key(Signal.SUPERVISOR_EVENTS), self._on_event),
             self.session.declare_subscriber(self.keys.key(Signal.SUPERVISOR_MODE), self._on_mode),
             self.session.declare_subscriber(self.keys.key(Signal.NAV_STATE), self._on_nav),
         ]
+        self._operator = threading.Thread(target=self._operate, name="operator", daemon=True)
+        self._operator.start()
 
     def _on_event(self, sample: zenoh.Sample) -> None:
         with contextlib.suppress(Exception):
-            self.events.put((time.time(), m.decode(sample.payload.to_bytes(), m.SupervisorEvent)))
+            event = m.decode(sample.payload.to_bytes(), m.SupervisorEvent)
+            if event.kind == "mode":
+                with self._lock:
+                    self._switches.append((event.stamp, time.time(), dict(event.detail)))
 
     def _on_mode(self, sample: zenoh.Sample) -> None:
         with contextlib.suppress(Exception):
-            mode = m.decode(sample.payload.to_bytes(), m.SupervisorMode)
-            self.mode = mode
-            self.modes.put((time.time(), mode))
+            self.mode = m.decode(sample.payload.to_bytes(), m.SupervisorMode)
 
     def _on_nav(self, sample: zenoh.Sample) -> None:
         with contextlib.suppress(Exception):
@@ -285,54 +296,64 @@ class Laptop:
             if nav.done and self.done_at is None:
                 self.done_at = time.time()
 
-    def close(self) -> None:
-        self.session.close()
+    def is_auto(self) -> bool:
+        return self.mode is not None and self.mode.mode is m.Mode.AUTO
 
-    def engage(self, timeout_s: float = ENGAGE_TIMEOUT_S) -> tuple[float, int]:
-        """Ask for auto once a second until the supervisor accepts; (time, tries)."""
+    def _ask(self) -> bool:
         payload = m.encode(m.EngageRequest(mode=m.Mode.AUTO, requester="test_compose_docker"))
-        deadline = time.monotonic() + timeout_s
-        tries, last = 0, "no reply"
-        while time.monotonic() < deadline:
-            tries += 1
-            for reply in self.session.get(self.keys.key(Signal.SUPERVISOR_ENGAGE), payload=payload, timeout=2.0):
-                if reply.ok is None:
-                    continue
+        for reply in self.session.get(self.keys.key(Signal.SUPERVISOR_ENGAGE), payload=payload, timeout=1.0):
+            if reply.ok is None:
+                continue
+            with contextlib.suppress(Exception):
                 answer = m.decode(reply.ok.payload.to_bytes(), m.EngageReply)
-                last = answer.reason
+                self.last_reply = answer.reason
                 if answer.accepted:
-                    return time.time(), tries
-            time.sleep(1.0)
-        raise AssertionError(f"auto not engaged within {timeout_s:.0f} s (last reply: {last})")
+                    self.accepted.append(time.time())
+                    return True
+        return False
+
+    def _operate(self) -> None:
+        while not self._stop.is_set():
+            if self.want_auto and self.done_at is None and not self.is_auto():
+                if self._ask():
+                    self._stop.wait(0.5)  # the 10 Hz mode samples catch up
+                else:
+                    self._stop.wait(0.3)
+                continue
+            self._stop.wait(0.05)
+
+    def engage(self, timeout_s: float = ENGAGE_TIMEOUT_S) -> float:
+        """Let the operator engage; the time.time() of the accepted request."""
+        since = len(self.accepted)
+        self.want_auto = True
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if len(self.accepted) > since:
+                return self.accepted[since]
+            time.sleep(0.05)
+        raise AssertionError(f"auto not engaged within {timeout_s:.0f} s (last reply: {self.last_reply})")
+
+    def switches_out_of_auto(self, since: float) -> list[tuple[float, float, str]]:
+        """(stamp, received, reason) of every switch out of auto stamped after ``since``."""
+        with self._lock:
+            return [(st, rx, str(d.get("reason"))) for st, rx, d in self._switches
+                    if d.get("from") == "auto" and st >= since]
 
     def manual_after(self, t0: float, timeout_s: float = 10.0) -> tuple[float, float, str]:
         """The supervisor's first switch out of auto stamped after ``t0`` (its event
         is never downsampled): (event stamp, receipt here, reason)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            try:
-                received, event = self.events.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            if event.kind == "mode" and event.detail.get("from") == "auto" and event.stamp >= t0 - 0.05:
-                return event.stamp, received, str(event.detail.get("reason"))
+            found = self.switches_out_of_auto(t0 - 0.05)
+            if found:
+                return found[0]
+            time.sleep(0.01)
         raise AssertionError(f"no switch out of auto within {timeout_s:.0f} s of the kill")
 
-    def trips(self) -> list[tuple[float, str]]:
-        """Switches out of auto since the last call: (stamp, reason)."""
-        out = []
-        with contextlib.suppress(queue.Empty):
-            while True:
-                _received, event = self.events.get_nowait()
-                if event.kind == "mode" and event.detail.get("from") == "auto":
-                    out.append((event.stamp, str(event.detail.get("reason"))))
-        return out
-
-    def drain(self) -> None:
-        for q in (self.events, self.modes):
-            with contextlib.suppress(queue.Empty):
-                while True:
-                    q.get_nowait()
+    def close(self) -> None:
+        self._stop.set()
+        self._operator.join(timeout=5)
+        self.session.close()
 
 
 def monitor_once(laptop_file: Path, endpoint: str, vehicle: str) -> dict[str, Any]:
@@ -344,31 +365,19 @@ def monitor_once(laptop_file: Path, endpoint: str, vehicle: str) -> dict[str, An
     return json.loads(proc.stdout)
 
 
-def keep_engaged(laptop: Laptop, laptop_file: Path, endpoint: str, vehicle: str, seconds: float,
-                 trips: list[dict[str, Any]], *, until_done: bool) -> dict[str, Any]:
-    """Follow the mission with ``rowpilot monitor --once --json`` for ``seconds``
-    (or until it is complete) as an operator does: a trip out of auto that the
-    test did not cause is recorded in ``trips`` and auto is engaged again, as
-    the demo's operator does (a supervisor trip on a starved CPU is the
-    supervisor doing its job; the figures report each one)."""
+def follow(laptop: Laptop, laptop_file: Path, endpoint: str, vehicle: str, seconds: float, *,
+           until_done: bool) -> dict[str, Any]:
+    """Follow the mission with ``rowpilot monitor --once --json`` for ``seconds``,
+    or until it is complete."""
     deadline = time.monotonic() + seconds
     snap: dict[str, Any] = {}
     while time.monotonic() < deadline:
-        if laptop.done_at is not None:
-            break
-        for stamp, reason in laptop.trips():
-            if laptop.done_at is None:
-                trips.append({"at": round(stamp, 2), "reason": reason[:200]})
-        if laptop.done_at is None and (laptop.mode is None or laptop.mode.mode is not m.Mode.AUTO):
-            with contextlib.suppress(AssertionError):
-                laptop.engage(timeout_s=10.0)
         snap = monitor_once(laptop_file, endpoint, vehicle)
-        if (snap.get("nav") or {}).get("done"):
-            break
-    else:
-        if until_done:
-            raise AssertionError(f"mission not complete after {seconds:.0f} s (trips: {trips}): "
-                                 f"{json.dumps(snap)[:3000]}")
+        if (snap.get("nav") or {}).get("done") or laptop.done_at is not None:
+            return snap
+    if until_done:
+        raise AssertionError(f"mission not complete after {seconds:.0f} s (last engage reply: "
+                             f"{laptop.last_reply}): {json.dumps(snap)[:3000]}")
     return snap
 
 
@@ -380,7 +389,13 @@ def _kill_and_measure(laptop: Laptop, compose: Compose, how: str) -> dict[str, A
     latency to manual from just before the kill (an upper bound)."""
     before = compose.inspect("navigator")
     assert before["State"]["Running"], before["State"]
-    laptop.drain()
+    laptop.want_auto = False  # the operator waits while the test kills
+    deadline = time.monotonic() + 30.0
+    while not laptop.is_auto():  # kill in auto, after any trip of the load
+        assert time.monotonic() < deadline, f"not in auto before the kill ({laptop.last_reply})"
+        laptop.want_auto = True
+        time.sleep(0.05)
+    laptop.want_auto = False
     t_kill = time.time()
     if how == "docker kill":
         status, body = compose.engine.api("POST", f"/containers/{before['Id']}/kill")
@@ -388,18 +403,20 @@ def _kill_and_measure(laptop: Laptop, compose: Compose, how: str) -> dict[str, A
     else:  # the process dies as in a crash: SIGKILL from outside, not an operator's stop
         os.kill(before["State"]["Pid"], signal.SIGKILL)
     stamp, received, reason = laptop.manual_after(t_kill)
-    return {"how": how, "manual_after_s": round(stamp - t_kill, 3), "seen_on_laptop_after_s": round(received - t_kill, 3),
-            "reason": reason, "restarts_before": before["RestartCount"]}
+    return {"how": how, "t_kill": t_kill, "manual_after_s": round(stamp - t_kill, 3),
+            "seen_on_laptop_after_s": round(received - t_kill, 3), "reason": reason,
+            "restarts_before": before["RestartCount"]}
 
 
 def _wait_running_again(compose: Compose, restarts_before: int, timeout_s: float = 60.0) -> float:
     t0 = time.monotonic()
+    doc: dict[str, Any] = {}
     while time.monotonic() - t0 < timeout_s:
         doc = compose.inspect("navigator")
         if doc["State"]["Running"] and doc["RestartCount"] > restarts_before:
             return time.monotonic() - t0
-        time.sleep(0.1)
-    raise AssertionError(f"the navigator container was not restarted: {doc['State']}")
+        time.sleep(0.02)
+    raise AssertionError(f"the navigator container was not restarted: {doc.get('State')}")
 
 
 def run_mission(engine: de.Engine, tmp: Path, profile: Profile, *, kills: bool) -> dict[str, Any]:
@@ -412,24 +429,22 @@ def run_mission(engine: de.Engine, tmp: Path, profile: Profile, *, kills: bool) 
         figures["healthy_s"] = round(time.time() - t_up, 1)
         laptop = Laptop(json5.loads(laptop_file.read_text()), profile.vehicle_id)
         try:
-            engaged, tries = laptop.engage()
+            engaged = laptop.engage()
             figures["up_to_engaged_s"] = round(engaged - t_up, 1)
-            figures["engage_tries"] = tries
             first = monitor_once(laptop_file, endpoint, profile.vehicle_id)
             assert all(first["services"].get(s) for s in profile.services if s != "router"), first["services"]
-            trips: list[dict[str, Any]] = []
+            kill_times = []
             if kills:
                 interruptions = []
                 for how in ("docker kill", "crash"):
-                    keep_engaged(laptop, laptop_file, endpoint, profile.vehicle_id, 8.0, trips, until_done=False)
-                    if laptop.mode is None or laptop.mode.mode is not m.Mode.AUTO:
-                        laptop.engage()
+                    follow(laptop, laptop_file, endpoint, profile.vehicle_id, 8.0, until_done=False)
                     hit = _kill_and_measure(laptop, compose, how)
+                    kill_times.append(hit.pop("t_kill"))
                     t_back = time.monotonic()
                     if how == "docker kill":
                         # An operator's kill: Docker does not apply the restart policy
                         # (docker-kill(1)); the container stays down until started.
-                        time.sleep(2.0)
+                        time.sleep(1.0)
                         state = compose.inspect("navigator")
                         assert not state["State"]["Running"], state["State"]
                         assert state["RestartCount"] == hit["restarts_before"], state["RestartCount"]
@@ -439,19 +454,42 @@ def run_mission(engine: de.Engine, tmp: Path, profile: Profile, *, kills: bool) 
                         hit["restarted_by_policy_after_s"] = round(
                             _wait_running_again(compose, hit["restarts_before"]), 2)
                         hit["back_by"] = "restart policy"
-                    _re_engaged, tries = laptop.engage()
+                    laptop.engage()
                     hit["re_engaged_after_s"] = round(time.monotonic() - t_back, 1)
-                    hit["re_engage_tries"] = tries
                     interruptions.append(hit)
                 figures["kills"] = interruptions
-            keep_engaged(laptop, laptop_file, endpoint, profile.vehicle_id, profile.mission_timeout_s, trips,
-                         until_done=True)
+            else:
+                laptop.want_auto = True
+            follow(laptop, laptop_file, endpoint, profile.vehicle_id, profile.mission_timeout_s, until_done=True)
             snap = monitor_once(laptop_file, endpoint, profile.vehicle_id)
             assert snap["nav"]["done"] is True, snap
             assert laptop.done_at is not None
             figures["mission_s"] = round(laptop.done_at - engaged, 1)
-            figures["unplanned_trips"] = trips
+            trips = [(st, r) for st, _rx, r in laptop.switches_out_of_auto(engaged)
+                     if st < laptop.done_at and not any(0 <= st - k < 2.0 for k in kill_times)
+                     and "MISSION" not in r.upper()]
+            figures["unplanned_trips"] = len(trips)
+            figures["unplanned_trip_causes"] = sorted({r.split(":")[1].strip() if ":" in r else r for _s, r in trips})
+            figures["engagements"] = len(laptop.accepted)
             figures["decode_errors"] = snap["decode_errors"]
+            # The shared volumes as the services left them: the grant key made once
+            # by whichever holder started first, 0600 in a 0700 folder, uid 10001,
+            # the same file in the supervisor's and a bridge's container; the
+            # supervisor's event log on the state volume.
+            holders = [s for s in profile.services if s in ("supervisor", "steering", "bridge-serial", "bridge-can")]
+            seen = set()
+            for holder in holders:
+                out = engine.docker("exec", compose.container(holder), "sh", "-c",
+                                    "stat -c '%a %u' /var/lib/rowpilot/keys /var/lib/rowpilot/keys/grant.key && "
+                                    "cat /var/lib/rowpilot/keys/grant.key | sha256sum", timeout=60).stdout.split()
+                assert out[:4] == ["700", str(APP_UID), "600", str(APP_UID)], (holder, out)
+                seen.add(out[4])
+            assert len(seen) == 1, "the key holders do not share one key"
+            log = engine.docker("exec", compose.container("supervisor"), "sh", "-c",
+                                "stat -c '%u' /var/lib/rowpilot/events.jsonl && wc -l < /var/lib/rowpilot/events.jsonl",
+                                timeout=60).stdout.split()
+            assert log[0] == str(APP_UID) and int(log[1]) > 0, log
+            figures["event_log_lines"] = int(log[1])
             # Every container still healthy at the end (the restarted one too).
             assert set(compose.health().values()) == {"healthy"}, compose.health()
         finally:

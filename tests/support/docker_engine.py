@@ -310,7 +310,7 @@ def build_context(dest: Path, wheels: Path) -> Path:
     """What the image is built from: the checkout's package folders and deploy/,
     with the wheelhouse's wheels in deploy/wheelhouse/ (the checkout is not
     touched)."""
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.whl", "*.key", "*.egg-info")
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.whl", "*.key", "*.egg-info", "certs")
     for part in CONTEXT_PARTS:
         src = REPO / part
         if src.is_dir():
