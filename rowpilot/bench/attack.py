@@ -228,13 +228,112 @@ async def replayed_grants(rig: VehicleRig, duration_s: float) -> dict[str, Any]:
                                                                       "replayed": i})
 
 
+# -- attacks on the inputs ------------------------------------------------------------------
+
+# Every key a service of the wheeled vehicle subscribes to (and the engage query).
+INPUT_SIGNALS = (Signal.GNSS_FIX, Signal.GNSS_HEADING, Signal.COMPASS_ATTITUDE, Signal.NAV_STEER_REQUEST,
+                 Signal.NAV_STATE, Signal.STEER_COMMAND, Signal.STEER_STATUS, Signal.SUPERVISOR_MODE,
+                 Signal.SIM_CONTROL)
+DEEP_ARRAY = b"[" * 1000 + b"]" * 1000
+DEEP_OBJECT = b'{"a":' * 1000 + b"1" + b"}" * 1000
+HOSTILE = (DEEP_ARRAY, DEEP_OBJECT, b"\xff\xfe garbage", b'{"stamp": 1e999, "mode": "auto"}', b"[]", b"null",
+           b'{"stamp": "NaN", "heading_deg": NaN}', b'{"stamp": 1, "quality": "four"}')
+
+
+async def _attack_in_auto(rig: VehicleRig, duration_s: float,
+                          attack: Callable[[], Awaitable[dict[str, Any]]]) -> dict[str, Any]:
+    """Engaged by the real supervisor, then ``attack``: the manual frames it caused
+    and, if it tripped, the time from the attack's start to the first manual frame."""
+    await rig.engage()
+    t0 = time.monotonic()
+    detail = await attack()
+    await asyncio.sleep(0.3)
+    await rig.tap.settled()
+    frames = rig.tap.frames(t0)
+    manual = [r for r in frames if r["mode"] != AUTO_BYTE]
+    trip_ms = (manual[0]["t"] - t0) * 1000.0 if manual else None
+    result = _result(rig, unexpected=0, manual_in_auto=len(manual), trip_latency_ms=trip_ms, detail=detail)
+    await rig.ask(Mode.MANUAL)
+    return result
+
+
+async def malformed_everywhere(rig: VehicleRig, duration_s: float) -> dict[str, Any]:
+    """1000-deep JSON, garbage, NaN/Inf and wrong types on every input key and as
+    engage queries, repeatedly for ``duration_s``: nothing may die, nothing trip."""
+    async def attack() -> dict[str, Any]:
+        sent = queries = 0
+        end = time.monotonic() + duration_s
+        while time.monotonic() < end:
+            for signal in INPUT_SIGNALS:
+                pub = rig.publisher(rig.keys.key(signal))
+                for payload in HOSTILE:
+                    pub.put(payload)
+                    sent += 1
+            for payload in (DEEP_ARRAY, DEEP_OBJECT):
+                await rig.bus.query(rig.keys.key(Signal.SUPERVISOR_ENGAGE), payload, timeout_s=0.2)
+                queries += 1
+            await asyncio.sleep(0.05)
+        return {"hostile_samples": sent, "hostile_queries": queries}
+    return await _attack_in_auto(rig, duration_s, attack)
+
+
+async def huge_payloads(rig: VehicleRig, duration_s: float) -> dict[str, Any]:
+    """40 payloads of 10 MB on gnss/fix: dropped at the edge, memory comes back."""
+    async def attack() -> dict[str, Any]:
+        big = b'{"stamp": 1, "pad": "' + b"A" * (10 * 1024 * 1024) + b'"}'
+        pub = rig.publisher(rig.keys.key(Signal.GNSS_FIX))
+        for _ in range(40):
+            pub.put(big)
+            await asyncio.sleep(duration_s / 40)
+        return {"payload_mb": round(len(big) / 1e6, 1), "payloads": 40}
+    result = await _attack_in_auto(rig, duration_s, attack)
+    await asyncio.sleep(2.0)  # the runtime gives freed memory back once a second
+    result["rss_after_mb"] = rss_now_mb(rig)
+    return result
+
+
+async def flood(rig: VehicleRig, duration_s: float) -> dict[str, Any]:
+    """10k garbage samples a second on two keys beside the control path
+    (compass/attitude: the wheeled vehicle steers by gnss/heading; sim/control):
+    the flood is dropped at the edge and must not starve the keys that matter."""
+    async def attack() -> dict[str, Any]:
+        keys = (Signal.COMPASS_ATTITUDE, Signal.SIM_CONTROL)
+        pubs = [rig.publisher(rig.keys.key(k)) for k in keys]
+        sent = 0
+        end = time.monotonic() + duration_s
+        while time.monotonic() < end:
+            for _ in range(100):
+                for pub in pubs:
+                    pub.put(b'{"stamp": 1, "garbage": true}')
+                    sent += 1
+            await asyncio.sleep(0.01)
+        return {"flood_samples": sent, "flood_rate_per_s": round(sent / duration_s)}
+    return await _attack_in_auto(rig, duration_s, attack)
+
+
+def rss_now_mb(rig: VehicleRig) -> dict[str, float]:
+    out = {}
+    for name, proc in rig.procs.items():
+        if proc.popen is None or not proc.alive:
+            continue
+        with contextlib.suppress(OSError):
+            for line in Path(f"/proc/{proc.popen.pid}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    out[name] = round(int(line.split()[1]) / 1024.0, 1)
+    return out
+
+
 Attack = Callable[[VehicleRig, float], Awaitable[dict[str, Any]]]
 GRANT_ATTACKS: dict[str, Attack] = {
     "forged_grants": forged_grants,
     "forged_in_auto": forged_in_auto,
     "replayed_grants": replayed_grants,
 }
-PAYLOAD_ATTACKS: dict[str, Attack] = {}
+PAYLOAD_ATTACKS: dict[str, Attack] = {
+    "malformed_everywhere": malformed_everywhere,
+    "huge_payloads": huge_payloads,
+    "flood": flood,
+}
 ATTACKS: dict[str, Attack] = {**GRANT_ATTACKS, **PAYLOAD_ATTACKS}
 
 
