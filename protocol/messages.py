@@ -245,6 +245,9 @@ class NavState(Message, frozen=True, kw_only=True):
     distance_to_turn_m: NonNegative | None = None
     speed_mps: NonNegative | None = None
     controller: str = ""
+    # The line's nudge (supervisor/nudge): the whole mission shifted by this, metres.
+    nudge_east_m: float = 0.0
+    nudge_north_m: float = 0.0
 
 
 class SteerRequest(Message, frozen=True, kw_only=True):
@@ -383,6 +386,34 @@ class EngageReply(msgspec.Struct, frozen=True, kw_only=True):
     mode: Mode
 
 
+class NudgeAction(str, enum.Enum):
+    SHIFT = "shift"  # move the active line sideways by offset_m (+ left of its direction of travel)
+    RETURN = "return"  # back to the line as planned (no nudge)
+
+
+class NudgeRequest(msgspec.Struct, frozen=True, kw_only=True):
+    """Payload of a query to supervisor/nudge: shift the active line (GNSS drift between days)."""
+
+    action: NudgeAction = NudgeAction.SHIFT
+    offset_m: float = 0.0
+    requester: str = ""
+
+
+class NudgeReply(msgspec.Struct, frozen=True, kw_only=True):
+    accepted: bool
+    reason: str
+    total_m: float = 0.0  # the sum of the accepted shifts since the last return
+
+
+class NavNudge(Message, frozen=True, kw_only=True):
+    """nav/nudge: a nudge the supervisor accepted, for the navigator (and monitors)."""
+
+    action: NudgeAction
+    offset_m: float = 0.0
+    total_m: float = 0.0
+    requester: str = ""
+
+
 # -- sim / diagnostics -----------------------------------------------------------------
 
 
@@ -451,11 +482,13 @@ SIGNAL_TYPES: Final[dict[Signal, type[msgspec.Struct]]] = {
     Signal.NAV_STEER_REQUEST: SteerRequest,
     Signal.NAV_EVENTS: NavEvent,
     Signal.NAV_PLAN: NavPlan,
+    Signal.NAV_NUDGE: NavNudge,
     Signal.STEER_COMMAND: SteerCommand,
     Signal.STEER_STATUS: SteerStatus,
     Signal.SUPERVISOR_MODE: SupervisorMode,
     Signal.SUPERVISOR_ALARM: SupervisorAlarm,
     Signal.SUPERVISOR_ENGAGE: EngageRequest,
+    Signal.SUPERVISOR_NUDGE: NudgeRequest,
     Signal.SUPERVISOR_EVENTS: SupervisorEvent,
     Signal.SIM_TRUTH: SimTruth,
     Signal.SIM_DEVICES: SimDevices,

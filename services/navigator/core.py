@@ -34,12 +34,14 @@ from rowpilot.protocol.messages import (
     GnssFix,
     GnssHeading,
     NavEvent,
+    NavNudge,
     NavEventKind,
     NavState,
     SteerRequest,
     VehicleKind,
 )
 from rowpilot.services.navigator.controllers import Controller, TrackingInput
+from rowpilot.services.navigator.nudge import Nudge, apply_nudge, translate_path
 from rowpilot.protocol.angles import heading_to_math_rad, wrap_deg
 from rowpilot.services.navigator.paths import Path, PathError, PathProjection, SegmentKind
 from rowpilot.services.runtime.config import AntennaConfig, VehicleConfig
@@ -215,6 +217,7 @@ class Navigator:
         self._stats: dict[int, RowStats] = {}
         self._truth: dict[int, RowStats] = {}
         self._float_since: float | None = None  # start of the current run of RTK-float fixes
+        self.nudge = Nudge()  # the translation of the mission's path (nav/nudge), shown in nav/state
 
     # -- mission ------------------------------------------------------------------------
 
@@ -240,6 +243,14 @@ class Navigator:
     @property
     def path(self) -> Path | None:
         return None if self._mission is None else self._mission.path
+
+    def shift(self, path: Path, nudge: Nudge) -> None:
+        """Go on with ``path`` (the mission's, translated by ``nudge``: the same segments moved),
+        keeping the segment index, the statistics and the controller's state."""
+        if self._mission is None or len(path.segments) != len(self._mission.path.segments):
+            raise PathError("a nudged path must have the mission's segments")
+        self._mission = _Mission(self._mission.mission_id, path)
+        self.nudge = nudge
 
     @property
     def segment_index(self) -> int:
@@ -444,6 +455,8 @@ class Navigator:
             distance_to_turn_m=max(proj.distance_to_segment_end_m, 0.0) if proj.kind is SegmentKind.ROW else None,
             speed_mps=abs(fix.speed_mps) if math.isfinite(fix.speed_mps) else None,
             controller=self.controller.name,
+            nudge_east_m=self.nudge.east_m,
+            nudge_north_m=self.nudge.north_m,
         )
 
     def _idle_state(self, now: float, reason: str, segment: int) -> NavState:
@@ -454,6 +467,7 @@ class Navigator:
         return NavState(
             stamp=now, xte_m=0.0, heading_error_deg=0.0, segment=segment, progress=progress,
             done=self._done, ready=False, reason=reason, controller=self.controller.name,
+            nudge_east_m=self.nudge.east_m, nudge_north_m=self.nudge.north_m,
         )
 
 
@@ -489,9 +503,12 @@ class NavigatorNode:
 
     def __init__(self, navigator: Navigator, path: Path, mission_id: str, antenna: AntennaConfig,
                  heading_max_age_s: float = HEADING_MAX_AGE_S,
-                 attitude_max_age_s: float = ATTITUDE_MAX_AGE_S) -> None:
+                 attitude_max_age_s: float = ATTITUDE_MAX_AGE_S, nudge: Nudge = Nudge()) -> None:
         self.navigator = navigator
-        self.path = path
+        self.plan_path = path  # as planned; ``path`` is it translated by the nudge
+        self.nudge = nudge
+        self.path = translate_path(path, nudge)
+        self._last_point: tuple[float, float] | None = None
         self.mission_id = mission_id
         self.antenna = antenna
         self.heading_max_age_s = heading_max_age_s
@@ -503,7 +520,23 @@ class NavigatorNode:
     def start(self, now: float) -> NavEvent:
         """Load the mission on its first segment (the mission_loaded event)."""
         self._resumed = False
-        return self.navigator.load(self.path, self.mission_id, now)
+        event = self.navigator.load(self.path, self.mission_id, now)
+        self.navigator.nudge = self.nudge
+        return event
+
+    def on_nudge(self, msg: NavNudge, now: float) -> Nudge:
+        """Apply an accepted nudge (nav/nudge): the whole mission moves sideways of the active
+        line where the vehicle is (or the line's start before the first fix); returns the new
+        translation, for the shell to store with the mission."""
+        index = self.navigator.segment_index
+        seg = self.path.segments[index]
+        local = 0.0
+        if self._last_point is not None:
+            local = min(max(self.path.project_on(index, *self._last_point).local_s_m, 0.0), seg.length_m)
+        self.nudge = apply_nudge(self.nudge, msg, seg.angle_at(local))
+        self.path = translate_path(self.plan_path, self.nudge)
+        self.navigator.shift(self.path, self.nudge)
+        return self.nudge
 
     def _approaching(self, index: int, east: float, north: float, heading_deg: float) -> bool:
         """The vehicle is on, or lined up just before, segment ``index`` (its mission start):
@@ -536,6 +569,7 @@ class NavigatorNode:
         roll = att[0].roll_deg if att_fresh and att[0].roll_deg is not None else 0.0  # type: ignore[index]
         pitch = att[0].pitch_deg if att_fresh and att[0].pitch_deg is not None else 0.0  # type: ignore[index]
         east, north = control_point_from_antenna(fix.east_m, fix.north_m, heading_deg, roll, pitch, self.antenna)
+        self._last_point = (east, north)
         events: list[NavEvent] = []
         if not self._resumed:
             self._resumed = True

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import logging
 
 from rowpilot.protocol import messages as m
@@ -21,7 +22,8 @@ from rowpilot.protocol.keys import Signal
 from rowpilot.protocol.messages import VehicleKind
 from rowpilot.services.navigator.controllers import VehicleModel, make_controller
 from rowpilot.services.navigator.core import Navigator, NavigatorNode, NavigatorParams
-from rowpilot.services.navigator.mission import Mission, MissionError, load_mission
+from rowpilot.services.navigator.mission import Mission, MissionError, load_mission, save_mission
+from rowpilot.services.navigator.nudge import Nudge
 from rowpilot.services.runtime.bus import INPUT_INBOX, Overflow
 from rowpilot.services.runtime.config import replace_section
 from rowpilot.services.runtime.errors import ConfigError
@@ -69,11 +71,13 @@ def run(args: argparse.Namespace) -> int:
 async def main(ctx: ServiceContext, mission: Mission, controller) -> None:
     cfg = ctx.config
     nav = Navigator(NavigatorParams.from_config(cfg), controller, cfg.kind)
-    node = NavigatorNode(nav, mission.path, mission.mission_id, cfg.antenna)
+    node = NavigatorNode(nav, mission.path, mission.mission_id, cfg.antenna,
+                         nudge=Nudge(mission.nudge_east_m, mission.nudge_north_m))
     keys = ctx.keys
     fixes = ctx.bus.subscribe(keys.key(Signal.GNSS_FIX), maxsize=INPUT_INBOX, overflow=Overflow.DROP_OLDEST)
     headings = ctx.bus.subscribe(keys.key(Signal.GNSS_HEADING), maxsize=INPUT_INBOX, overflow=Overflow.DROP_OLDEST)
     attitudes = ctx.bus.subscribe(keys.key(Signal.COMPASS_ATTITUDE), maxsize=INPUT_INBOX, overflow=Overflow.DROP_OLDEST)
+    nudges = ctx.bus.subscribe(keys.key(Signal.NAV_NUDGE), maxsize=16)
     req_pub = ctx.bus.publisher(keys.key(Signal.NAV_STEER_REQUEST))
     state_pub = ctx.bus.publisher(keys.key(Signal.NAV_STATE))
     events_pub = ctx.bus.publisher(keys.key(Signal.NAV_EVENTS), block=True)  # few, and none may be lost
@@ -94,10 +98,28 @@ async def main(ctx: ServiceContext, mission: Mission, controller) -> None:
             if msg is not None:
                 node.on_attitude(msg, sample.received)
 
+    async def take_nudges() -> None:
+        """nav/nudge (the supervisor's checks passed): shift the mission, store the shift with it."""
+        nonlocal mission
+        async for sample in nudges:
+            msg = ctx.decode(sample, m.NavNudge, "nav/nudge")
+            if msg is None:
+                continue
+            shift = node.on_nudge(msg, ctx.clock())
+            mission = dataclasses.replace(mission, nudge_east_m=shift.east_m, nudge_north_m=shift.north_m)
+            log.info("navigator: nudge %s %+.3f m from %s: the mission is shifted (%+.3f, %+.3f) m", msg.action.value,
+                     msg.offset_m, msg.requester or "?", shift.east_m, shift.north_m)
+            if cfg.navigator.mission:
+                try:
+                    await asyncio.to_thread(save_mission, mission, cfg.navigator.mission)
+                except MissionError as err:
+                    log.error("navigator: the nudge is applied but could not be stored: %s", err)
+
     async def publish_plan() -> None:
-        plan_pub.send(mission.nav_plan(ctx.clock()))
+        # The path as driven: nudged when the line has been shifted.
+        plan_pub.send(dataclasses.replace(mission, path=node.path).nav_plan(ctx.clock()))
         async for _ in ticks(PLAN_PERIOD_S):
-            plan_pub.send(mission.nav_plan(ctx.clock()))
+            plan_pub.send(dataclasses.replace(mission, path=node.path).nav_plan(ctx.clock()))
 
     async def take_fixes() -> None:
         async for sample in fixes:
@@ -118,4 +140,5 @@ async def main(ctx: ServiceContext, mission: Mission, controller) -> None:
         tg.create_task(publish_plan())
         tg.create_task(take_headings())
         tg.create_task(take_attitude())
+        tg.create_task(take_nudges())
         tg.create_task(take_fixes())

@@ -26,6 +26,7 @@ names the file.
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from dataclasses import asdict, dataclass
@@ -66,6 +67,10 @@ class Mission:
     path: Path
     origin: LocalFrame | None = None
     plan: PlanParams | None = None
+    # The line's nudge (nav/nudge, through the supervisor's checks): the whole path is driven
+    # moved by this; the segments stay as planned, so a return needs nothing else.
+    nudge_east_m: float = 0.0
+    nudge_north_m: float = 0.0
 
     def nav_plan(self, stamp: float) -> NavPlan:
         """The nav/plan message for monitors."""
@@ -130,12 +135,18 @@ class _Curve(msgspec.Struct, tag_field="type", tag="curve", forbid_unknown_field
     spacing_m: float = 0.5
 
 
+class _Nudge(msgspec.Struct, forbid_unknown_fields=True):
+    east_m: float
+    north_m: float
+
+
 class _MissionDoc(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     format: str = FORMAT
     version: int = VERSION
     mission_id: str
     origin: _Origin | None = None
     plan: _Plan | None = None
+    nudge: _Nudge | None = None
     segments: list[_Line | _Arc | _Curve] = []
 
 
@@ -165,6 +176,8 @@ def mission_to_json(mission: Mission) -> bytes:
         mission_id=mission.mission_id,
         origin=origin,
         plan=plan,
+        nudge=(None if mission.nudge_east_m == 0.0 and mission.nudge_north_m == 0.0
+               else _Nudge(mission.nudge_east_m, mission.nudge_north_m)),
         segments=[_segment_doc(s) for s in mission.path.segments],
     )
     return msgspec.json.format(msgspec.json.encode(doc), indent=2) + b"\n"
@@ -222,7 +235,11 @@ def mission_from_json(data: bytes | str, source: str = "<mission>") -> Mission:
             raise MissionError(f"{source}: {err}") from err
     else:
         raise MissionError(f"{source}: a mission needs segments or a plan")
-    return Mission(doc.mission_id, path, origin, plan)
+    nudge = doc.nudge or _Nudge(0.0, 0.0)
+    if not (math.isfinite(nudge.east_m) and math.isfinite(nudge.north_m)) or max(abs(nudge.east_m),
+                                                                                   abs(nudge.north_m)) > 10.0:
+        raise MissionError(f"{source}: nudge ({nudge.east_m}, {nudge.north_m}) m must be finite and within 10 m")
+    return Mission(doc.mission_id, path, origin, plan, nudge.east_m, nudge.north_m)
 
 
 def _path_from_docs(docs: list[_Line | _Arc | _Curve], source: str) -> Path:

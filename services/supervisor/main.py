@@ -37,6 +37,7 @@ from rowpilot.services.runtime.schedule import ticks
 from rowpilot.services.runtime.service import ServiceContext, run_service
 from rowpilot.services.runtime.config import VehicleConfig, replace_section
 from rowpilot.services.supervisor.core import EventKind, Outputs, Supervisor, SupervisorParams, check_event_log
+from rowpilot.services.supervisor.nudge import NudgeGate, NudgeLimits
 from rowpilot.services.supervisor.eventlog import EventLog, EventLogError, check_path, read_tail
 
 log = logging.getLogger(__name__)
@@ -201,6 +202,7 @@ async def main(ctx: ServiceContext, event_log_path: Path | None = None) -> None:
                 tg.create_task(_inputs(ctx, shell))
                 tg.create_task(_liveliness(ctx, shell))
                 tg.create_task(_requests(ctx, shell))
+                tg.create_task(_nudges(ctx, shell))
                 tg.create_task(_timer(ctx, shell))
                 tg.create_task(_probe_event_log(shell))
         finally:
@@ -252,6 +254,28 @@ async def _requests(ctx: ServiceContext, shell: _Shell) -> None:
     inbox = ctx.bus.queryable(ctx.keys.key(Signal.SUPERVISOR_ENGAGE), maxsize=16)
     async for req in inbox:
         _answer(ctx, shell, req)
+
+
+async def _nudges(ctx: ServiceContext, shell: _Shell) -> None:
+    """supervisor/nudge: the operator's line shifts, checked (services/supervisor/nudge.py) and
+    passed to the navigator on nav/nudge."""
+    gate = NudgeGate(NudgeLimits.from_config(ctx.config))
+    out = ctx.bus.publisher(ctx.keys.key(Signal.NAV_NUDGE), block=True)  # none may be lost
+    inbox = ctx.bus.queryable(ctx.keys.key(Signal.SUPERVISOR_NUDGE), maxsize=16)
+    async for req in inbox:
+        try:
+            ask = m.decode(req.payload, m.NudgeRequest, req.key)
+        except MessageDecodeError as err:
+            ctx.diag.decode_error("supervisor/nudge", err, ctx.clock(), log)
+            req.reply(m.encode(m.NudgeReply(accepted=False, reason=f"bad request: {err.reason} ({err.field})",
+                                            total_m=gate.total_m)))
+            continue
+        reply, nudge = gate.request(ask, shell.core.mode, ctx.clock())
+        log.info("supervisor: nudge %s %+.3f m from %s: %s (%s)", ask.action.value, ask.offset_m,
+                 ask.requester or "?", "accepted" if reply.accepted else "refused", reply.reason)
+        if nudge is not None:
+            out.send(nudge)
+        req.reply(m.encode(reply))
 
 
 def _answer(ctx: ServiceContext, shell: _Shell, req: Request) -> None:
