@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 import can
+import msgspec
 
 from rowpilot.bridge.can_bridge import (
     HOUSEKEEPING_PERIOD_S,
@@ -83,6 +84,12 @@ log = logging.getLogger(__name__)
 SERVICE = "bridge-isobus"
 WATCH_PERIOD_S = 0.01  # claim timers, machine silence, revocations between two GSCs
 DOWN_STATUS_PERIOD_S = 0.1
+# steer/status goes out at 50 Hz, as from the other bridges: each carries a fresh
+# challenge, and a grant must answer one younger than 200 ms. Between two GMIs
+# (every 80-100 ms) it repeats the latest with the same ``counter`` (the GMIs
+# received), so a silent machine shows as a frozen counter at the supervisor.
+STATUS_PERIOD_S = 0.02
+COUNTER_MODULO = 256
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -176,6 +183,9 @@ class IsobusBridge:
         self._link: _Link | None = None
         self._generation = 0
         self._last_gmi_at = 0.0
+        self._last_gmi = None
+        self._gmi_count = 0
+        self._last_status_publish = -1.0
         self._last_down_publish = -1.0
         self._bus_alarm = HeldAlarm()
         self._trip_alarm = HeldAlarm()
@@ -296,6 +306,7 @@ class IsobusBridge:
         self.gate.link_restored(now)
         self._link = link
         self._last_gmi_at = now  # the machine gets machine_timeout_s to speak up
+        self._last_gmi = None
         self._bus_alarm.clear()
         self._lost_logged = False
         self.ctx.diag.status = "claiming"
@@ -354,6 +365,8 @@ class IsobusBridge:
                 self._machine_trip(trip.reason, trip.grant_dropped, now)
             else:
                 self._revoke_at_once()
+            if now - self._last_status_publish >= STATUS_PERIOD_S * 0.95:
+                self._publish_status(now)
 
     def _on_failure(self, generation: int, reason: str) -> None:
         link = self._link
@@ -438,17 +451,28 @@ class IsobusBridge:
             self.ctx.diag.decode_error("isobus/gmi", err, received, log)
             return
         self._last_gmi_at = received
+        self._last_gmi = info
+        self._gmi_count = (self._gmi_count + 1) % COUNTER_MODULO
+        self.ctx.diag.tick("isobus/gmi", received)
         trip = self.gate.on_gmi(info, received)
         if trip is not None:
             self._machine_trip(trip.reason, trip.grant_dropped, received)
-        if self.claimer.state is ClaimState.LOST:
-            return  # steer/status says "address lost" (link down) until a reconnect
-        self.status_pub.send(steer_status_from_gmi(
-            info, received, intending=self.gate.intending, reset_pending=self.gate.reset_pending,
-            alarm=self._alarm_text(received), nonce=self.gate.challenge(received)))
-        self.ctx.diag.tick("steer/status", received)
+        self._publish_status(received)
         if self.ctx.diag.status == "machine_silent":
             self.ctx.diag.status = "ok" if self.claimer.can_send else "claiming"
+
+    def _publish_status(self, now: float) -> None:
+        """The latest GMI as steer/status, with a fresh challenge; nothing while the
+        machine is silent or the address lost (link-down statuses say why)."""
+        info = self._last_gmi
+        if info is None or self.claimer.state is ClaimState.LOST or not self.gate.machine_fresh(now):
+            return
+        status = steer_status_from_gmi(info, self._last_gmi_at, intending=self.gate.intending,
+                                       reset_pending=self.gate.reset_pending, alarm=self._alarm_text(now),
+                                       nonce=self.gate.challenge(now))
+        self.status_pub.send(msgspec.structs.replace(status, counter=self._gmi_count))
+        self._last_status_publish = now
+        self.ctx.diag.tick("steer/status", now)
 
     def _machine_trip(self, reason: str, grant_dropped: bool, now: float) -> None:
         """The machine left guidance (or went silent): "not intended" from this callback."""

@@ -155,9 +155,12 @@ class LiveState:
     interruptions: list[str] = field(default_factory=list)
 
 
+_KINDS = tuple(k.value for k in VehicleKind)  # tracked, wheeled, isobus (the steer-ready tractor)
+
+
 def _kind(args: argparse.Namespace) -> tuple[str, VehicleKind]:
     vehicle = args.vehicle or "tracked"
-    if vehicle in (VehicleKind.TRACKED.value, VehicleKind.WHEELED.value):
+    if vehicle in _KINDS:
         return f"demo-{vehicle}", VehicleKind(vehicle)
     return vehicle, VehicleKind.TRACKED
 
@@ -177,7 +180,7 @@ def _usage_problem(args: argparse.Namespace) -> str | None:
     for attr, option, why in _UNUSED:
         if getattr(args, attr, None) is not None:
             return f"{option} is not used: {why}"
-    if args.vehicle is not None and args.vehicle not in (VehicleKind.TRACKED.value, VehicleKind.WHEELED.value):
+    if args.vehicle is not None and args.vehicle not in _KINDS:
         try:
             validate_vehicle_id(args.vehicle)
         except InvalidKeyError as err:
@@ -316,7 +319,7 @@ def _free_port() -> int:
 
 
 def _services(kind: VehicleKind) -> list[str]:
-    bridge = "bridge-serial" if kind is VehicleKind.TRACKED else "bridge-can"
+    bridge = {VehicleKind.TRACKED: "bridge-serial", VehicleKind.ISOBUS: "bridge-isobus"}.get(kind, "bridge-can")
     return ["gnss", "compass", "navigator", "steering", bridge, "supervisor"]
 
 
@@ -387,7 +390,8 @@ async def _demo(args: argparse.Namespace, vehicle: str, scenario: DemoScenario,
             sim_cfg = work / "sim.toml"
             # The simulator's own config: the same vehicle, with placeholders for the
             # devices it is about to create.
-            placeholders = {d: f"(created by the simulator: {d})" for d in ("gnss", "compass", "steering", "ecu")}
+            placeholders = {d: f"(created by the simulator: {d})" for d in ("gnss", "compass", "steering", "ecu",
+                                                                                 "isobus")}
             sim_cfg.write_text(vehicle_toml(scenario, vehicle, connect, placeholders, str(work / "events.jsonl"),
                                             str(mission_file)))
             sim_child = await start(child("sim", [*sim_argv, "--config", str(sim_cfg)],
@@ -531,6 +535,10 @@ def _render(state: LiveState, scenario: DemoScenario, elapsed_s: float):
         if state.cmd.kind is VehicleKind.TRACKED:
             steer = (f"valve {state.cmd.valve_direction.value if state.cmd.valve_direction else '-'} "
                      f"{state.cmd.valve_flow_pct or 0:4.0f} %  target heading {state.cmd.target_heading_deg or 0:6.1f}")
+        elif state.cmd.kind is VehicleKind.ISOBUS:
+            estimated = state.status.curvature_1pm if state.status and state.status.curvature_1pm is not None else 0
+            steer = (f"curvature {(state.cmd.curvature_1pm or 0) * 1000:+6.1f} 1/km commanded, "
+                     f"{estimated * 1000:+6.1f} 1/km estimated (+ left)")
         else:
             measured = state.status.wheel_angle_deg if state.status and state.status.wheel_angle_deg is not None else 0
             steer = f"wheel target {state.cmd.target_angle_deg:+5.1f} deg, measured {measured:+5.1f} deg"

@@ -79,7 +79,9 @@ class DemoScenario:
                           row_spacing_m=self.row_spacing_m, row_count=self.rows, side=Side.RIGHT,
                           vehicle_kind=self.kind,
                           headland_width_m=8.0 if self.kind is VehicleKind.TRACKED else 12.0,
-                          min_turn_radius_m=4.5)
+                          # The steer-ready tractor's curvature limit is 0.2 1/m ([curvature]): its
+                          # U-turns are 6 m (0.17 1/m), one row spacing across.
+                          min_turn_radius_m=6.0 if self.kind is VehicleKind.ISOBUS else 4.5)
 
     def mission(self) -> Mission:
         if self.field is not None:
@@ -151,6 +153,21 @@ max_speed_mps = {max(scenario.speed_kmh / 3.6 * 1.5, 1.0):.2f}
 [serial_steering]
 port = "{devices["steering"]}"
 baud = 115200
+'''
+    if scenario.kind is VehicleKind.ISOBUS:
+        # GMI comes every 100 ms: the supervisor's steer/status deadline is three of them.
+        return common.replace("min_speed_mps = 0.1\n", "min_speed_mps = 0.1\nstatus_timeout_s = 0.35\n") + f'''
+[wheeled]
+min_turn_radius_m = 6.0
+
+[isobus]
+interface = "slcan"
+channel = "{devices["isobus"]}"
+bitrate = 250000
+
+[curvature]
+max_1pm = 0.2
+rate_1pms = 0.15
 '''
     return common + f'''
 [can]

@@ -52,7 +52,10 @@ def run(args: argparse.Namespace) -> int:
         if not nav.mission:
             raise ConfigError("navigator: no mission (navigator.mission in the config, or --mission FILE)")
         mission = load_mission(nav.mission)
-        controller = make_controller(nav.controller, cfg.kind, VehicleModel.from_config(cfg))
+        # The vehicle model decides how the navigator steers: an ISOBUS tractor is a
+        # wheeled (bicycle) vehicle to it, whatever takes the command downstream.
+        model = VehicleModel.from_config(cfg)
+        controller = make_controller(nav.controller, model.kind, model)
     except (ConfigError, MissionError) as err:
         setup_logging(args.log_level)
         log.error("%s", err)
@@ -70,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
 
 async def main(ctx: ServiceContext, mission: Mission, controller) -> None:
     cfg = ctx.config
-    nav = Navigator(NavigatorParams.from_config(cfg), controller, cfg.kind)
+    nav = Navigator(NavigatorParams.from_config(cfg), controller, controller.vehicle.kind)
     node = NavigatorNode(nav, mission.path, mission.mission_id, cfg.antenna,
                          nudge=Nudge(mission.nudge_east_m, mission.nudge_north_m))
     keys = ctx.keys
