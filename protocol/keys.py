@@ -39,7 +39,7 @@ class Signal(enum.Enum):
     NAV_STEER_REQUEST = ("nav", "steer_request")
     NAV_EVENTS = ("nav", "events")
     NAV_PLAN = ("nav", "plan")
-    NAV_NUDGE = ("nav", "nudge")
+    SUPERVISOR_LINE_SHIFT = ("supervisor", "line_shift")
     STEER_COMMAND = ("steer", "command")
     STEER_STATUS = ("steer", "status")
     SUPERVISOR_MODE = ("supervisor", "mode")

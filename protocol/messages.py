@@ -405,8 +405,8 @@ class NudgeReply(msgspec.Struct, frozen=True, kw_only=True):
     total_m: float = 0.0  # the sum of the accepted shifts since the last return
 
 
-class NavNudge(Message, frozen=True, kw_only=True):
-    """nav/nudge: a nudge the supervisor accepted, for the navigator (and monitors)."""
+class LineShift(Message, frozen=True, kw_only=True):
+    """supervisor/line_shift: a nudge the supervisor accepted, for the navigator (and monitors)."""
 
     action: NudgeAction
     offset_m: float = 0.0
@@ -482,7 +482,7 @@ SIGNAL_TYPES: Final[dict[Signal, type[msgspec.Struct]]] = {
     Signal.NAV_STEER_REQUEST: SteerRequest,
     Signal.NAV_EVENTS: NavEvent,
     Signal.NAV_PLAN: NavPlan,
-    Signal.NAV_NUDGE: NavNudge,
+    Signal.SUPERVISOR_LINE_SHIFT: LineShift,
     Signal.STEER_COMMAND: SteerCommand,
     Signal.STEER_STATUS: SteerStatus,
     Signal.SUPERVISOR_MODE: SupervisorMode,

@@ -39,6 +39,7 @@ COMMANDS: tuple[Command, ...] = (
     Command("monitor", "rowpilot.services.monitor.main", "live terminal dashboard of a vehicle"),
     Command("web", "rowpilot.services.web.server", "cab display in the browser: map, lightbar, engage (HTTP + WebSocket)"),
     Command("calibrate", "rowpilot.services.steering.calibrate", "wheel-angle sensor calibration procedure"),
+    Command("nudge", "rowpilot.services.supervisor.nudge_cli", "shift the active line sideways (or return): supervisor/nudge"),
     Command("plan", "rowpilot.services.planner.main", "coverage plan from a field boundary: mission, GeoJSON, PNG, metrics"),
     Command("bench", "rowpilot.bench.main", "benchmarks (sensors, tracking, steering, safety, footprint)"),
     Command("demo", "rowpilot.demo.main", "simulated mission on the embedded default"),

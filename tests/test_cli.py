@@ -87,7 +87,7 @@ def test_full_parser_knows_every_command():
 
 def _minimal_args(name: str) -> list[str]:
     return {"calibrate": ["was", "x.mcap"], "bench": ["sim"], "report": ["x.mcap"], "replay": ["x.mcap"],
-            "plan": ["field.geojson"]}.get(name, [])
+            "plan": ["field.geojson"], "nudge": ["0.05"]}.get(name, [])
 
 
 def test_bad_config_exits_2(tmp_path):

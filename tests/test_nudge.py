@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from rowpilot.protocol import messages as m
 from rowpilot.protocol.keys import KeySpace, Signal
-from rowpilot.protocol.messages import Mode, NavNudge, NudgeAction, NudgeRequest, VehicleKind
+from rowpilot.protocol.messages import Mode, LineShift, NudgeAction, NudgeRequest, VehicleKind
 from rowpilot.services.navigator import main as nav_main
 from rowpilot.services.navigator.controllers import VehicleModel, make_controller
 from rowpilot.services.navigator.core import Navigator, NavigatorNode, NavigatorParams
@@ -68,11 +68,11 @@ def test_gate_never_lets_the_line_wander_beyond_its_limits(asks):
 
 
 def test_shift_is_sideways_of_the_active_line_and_moves_the_whole_mission():
-    north = apply_nudge(Nudge(), NavNudge(stamp=0, action=NudgeAction.SHIFT, offset_m=0.2), math.pi / 2)
+    north = apply_nudge(Nudge(), LineShift(stamp=0, action=NudgeAction.SHIFT, offset_m=0.2), math.pi / 2)
     assert north.east_m == pytest.approx(-0.2) and north.north_m == pytest.approx(0.0, abs=1e-12)  # left of north
-    back = apply_nudge(north, NavNudge(stamp=0, action=NudgeAction.SHIFT, offset_m=0.2), -math.pi / 2)
+    back = apply_nudge(north, LineShift(stamp=0, action=NudgeAction.SHIFT, offset_m=0.2), -math.pi / 2)
     assert back.east_m == pytest.approx(0.0, abs=1e-12)  # the same shift seen from the other direction
-    assert apply_nudge(north, NavNudge(stamp=0, action=NudgeAction.RETURN), 0.0) == Nudge()
+    assert apply_nudge(north, LineShift(stamp=0, action=NudgeAction.RETURN), 0.0) == Nudge()
     path = _plan().path
     moved = translate_path(path, Nudge(1.0, -2.0))
     for a, b in zip(path.segments, moved.segments):
@@ -94,12 +94,12 @@ def test_node_applies_a_nudge_and_nav_state_shows_it():
     node.on_heading(m.GnssHeading(stamp=0.0, heading_deg=0.0, quality=4), 0.0)
     before = node.on_fix(_fix(0.0, 10.0), 0.0, 0.0).state
     assert before.xte_m == pytest.approx(0.0, abs=1e-9) and before.nudge_east_m == 0.0
-    node.on_nudge(NavNudge(stamp=0.1, action=NudgeAction.SHIFT, offset_m=0.1), 0.1)
+    node.on_nudge(LineShift(stamp=0.1, action=NudgeAction.SHIFT, offset_m=0.1), 0.1)
     node.on_heading(m.GnssHeading(stamp=0.2, heading_deg=0.0, quality=4), 0.2)
     after = node.on_fix(_fix(0.0, 10.1), 0.2, 0.2).state
     assert after.xte_m == pytest.approx(-0.1, abs=1e-9)  # the line moved 0.1 m left: the vehicle is right of it
     assert after.nudge_east_m == pytest.approx(-0.1) and after.segment == before.segment
-    node.on_nudge(NavNudge(stamp=0.3, action=NudgeAction.RETURN), 0.3)
+    node.on_nudge(LineShift(stamp=0.3, action=NudgeAction.RETURN), 0.3)
     node.on_heading(m.GnssHeading(stamp=0.4, heading_deg=0.0, quality=4), 0.4)
     assert node.on_fix(_fix(0.0, 10.2), 0.4, 0.4).state.xte_m == pytest.approx(0.0, abs=1e-9)
 
@@ -131,7 +131,7 @@ async def test_supervisor_answers_nudges_and_passes_them_to_the_navigator(tmp_pa
     stop = asyncio.Event()
     task = asyncio.create_task(serve("supervisor", cfg, lambda ctx: sup_main.main(ctx, tmp_path / "events.jsonl"),
                                      bus=bus, stop=stop))
-    nudges = bus.subscribe(KEYS.key(Signal.NAV_NUDGE), maxsize=10)
+    nudges = bus.subscribe(KEYS.key(Signal.SUPERVISOR_LINE_SHIFT), maxsize=10)
     try:
         replies = []
         for ask in (NudgeRequest(offset_m=0.05, requester="cab"), NudgeRequest(offset_m=0.9),
@@ -143,8 +143,8 @@ async def test_supervisor_answers_nudges_and_passes_them_to_the_navigator(tmp_pa
                 await asyncio.sleep(0.05)
             replies.append(m.decode(got[0], m.NudgeReply))
         assert [r.accepted for r in replies] == [True, False, True]
-        first = m.decode((await asyncio.wait_for(nudges.get(), 5)).payload, NavNudge)
-        second = m.decode((await asyncio.wait_for(nudges.get(), 5)).payload, NavNudge)
+        first = m.decode((await asyncio.wait_for(nudges.get(), 5)).payload, LineShift)
+        second = m.decode((await asyncio.wait_for(nudges.get(), 5)).payload, LineShift)
         assert (first.action, first.offset_m, first.requester) == (NudgeAction.SHIFT, 0.05, "cab")
         assert second.action is NudgeAction.RETURN and second.offset_m == pytest.approx(-0.05)
         bad = await bus.query(KEYS.key(Signal.SUPERVISOR_NUDGE), b'{"offset_m": "far"}', timeout_s=1.0)
@@ -169,7 +169,7 @@ async def test_navigator_shell_applies_stores_and_shows_a_nudge(tmp_path):
     states = bus.subscribe(KEYS.key(Signal.NAV_STATE), maxsize=100)
     try:
         await asyncio.wait_for(events.get(), 5)
-        bus.publisher(KEYS.key(Signal.NAV_NUDGE)).send(NavNudge(stamp=time.time(), action=NudgeAction.SHIFT,
+        bus.publisher(KEYS.key(Signal.SUPERVISOR_LINE_SHIFT)).send(LineShift(stamp=time.time(), action=NudgeAction.SHIFT,
                                                                 offset_m=0.2, total_m=0.2))
         for _ in range(100):
             if load_mission(file).nudge_east_m != 0.0:
@@ -186,3 +186,37 @@ async def test_navigator_shell_applies_stores_and_shows_a_nudge(tmp_path):
     finally:
         stop.set()
         assert await asyncio.wait_for(task, 5) == 0
+
+
+def test_nudge_command_arguments():
+    from rowpilot.services.runtime.errors import ConfigError
+    from rowpilot.services.supervisor.nudge_cli import parse_request
+
+    assert parse_request("0.05", "me") == NudgeRequest(offset_m=0.05, requester="me")
+    assert parse_request("Return", "me").action is NudgeAction.RETURN
+    for bad in ("left", "nan", "0"):
+        with pytest.raises(ConfigError):
+            parse_request(bad, "me")
+
+
+@pytest.mark.integration
+def test_nudge_command_through_a_real_supervisor(router_endpoint, processes, tmp_path):
+    import json as _json
+    import subprocess
+    import sys
+
+    key = tmp_path / "grant.key"
+    cfg = tmp_path / "v.toml"
+    cfg.write_text(f'[vehicle]\nid = "nu2"\nkind = "tracked"\n\n[zenoh]\nmode = "client"\nconnect = ["{router_endpoint}"]\n'
+                   f'\n[security]\ngrant_key_file = "{key}"\n\n[supervisor]\nevent_log = "{tmp_path / "ev.jsonl"}"\n')
+    processes.rowpilot("supervisor", "--config", str(cfg))
+    for _ in range(40):
+        proc = subprocess.run([sys.executable, "-m", "rowpilot", "nudge", "0.05", "--config", str(cfg),
+                               "--timeout", "1"], capture_output=True, text=True, timeout=60)
+        if proc.returncode == 0:
+            break
+    assert proc.returncode == 0, proc.stderr
+    assert _json.loads(proc.stdout) == {"accepted": True, "reason": "line shifted +0.050 m", "total_m": 0.05}
+    proc = subprocess.run([sys.executable, "-m", "rowpilot", "nudge", "0.9", "--config", str(cfg), "--timeout", "2"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1 and "limit of one nudge" in proc.stdout

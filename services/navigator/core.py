@@ -34,7 +34,7 @@ from rowpilot.protocol.messages import (
     GnssFix,
     GnssHeading,
     NavEvent,
-    NavNudge,
+    LineShift,
     NavEventKind,
     NavState,
     SteerRequest,
@@ -217,7 +217,7 @@ class Navigator:
         self._stats: dict[int, RowStats] = {}
         self._truth: dict[int, RowStats] = {}
         self._float_since: float | None = None  # start of the current run of RTK-float fixes
-        self.nudge = Nudge()  # the translation of the mission's path (nav/nudge), shown in nav/state
+        self.nudge = Nudge()  # the translation of the mission's path (supervisor/line_shift), shown in nav/state
 
     # -- mission ------------------------------------------------------------------------
 
@@ -524,8 +524,8 @@ class NavigatorNode:
         self.navigator.nudge = self.nudge
         return event
 
-    def on_nudge(self, msg: NavNudge, now: float) -> Nudge:
-        """Apply an accepted nudge (nav/nudge): the whole mission moves sideways of the active
+    def on_nudge(self, msg: LineShift, now: float) -> Nudge:
+        """Apply an accepted nudge (supervisor/line_shift): the whole mission moves sideways of the active
         line where the vehicle is (or the line's start before the first fix); returns the new
         translation, for the shell to store with the mission."""
         index = self.navigator.segment_index

@@ -80,7 +80,7 @@ async def main(ctx: ServiceContext, mission: Mission, controller) -> None:
     fixes = ctx.bus.subscribe(keys.key(Signal.GNSS_FIX), maxsize=INPUT_INBOX, overflow=Overflow.DROP_OLDEST)
     headings = ctx.bus.subscribe(keys.key(Signal.GNSS_HEADING), maxsize=INPUT_INBOX, overflow=Overflow.DROP_OLDEST)
     attitudes = ctx.bus.subscribe(keys.key(Signal.COMPASS_ATTITUDE), maxsize=INPUT_INBOX, overflow=Overflow.DROP_OLDEST)
-    nudges = ctx.bus.subscribe(keys.key(Signal.NAV_NUDGE), maxsize=16)
+    nudges = ctx.bus.subscribe(keys.key(Signal.SUPERVISOR_LINE_SHIFT), maxsize=16)
     req_pub = ctx.bus.publisher(keys.key(Signal.NAV_STEER_REQUEST))
     state_pub = ctx.bus.publisher(keys.key(Signal.NAV_STATE))
     events_pub = ctx.bus.publisher(keys.key(Signal.NAV_EVENTS), block=True)  # few, and none may be lost
@@ -102,10 +102,10 @@ async def main(ctx: ServiceContext, mission: Mission, controller) -> None:
                 node.on_attitude(msg, sample.received)
 
     async def take_nudges() -> None:
-        """nav/nudge (the supervisor's checks passed): shift the mission, store the shift with it."""
+        """supervisor/line_shift (the supervisor's checks passed): shift the mission, store the shift with it."""
         nonlocal mission
         async for sample in nudges:
-            msg = ctx.decode(sample, m.NavNudge, "nav/nudge")
+            msg = ctx.decode(sample, m.LineShift, "supervisor/line_shift")
             if msg is None:
                 continue
             shift = node.on_nudge(msg, ctx.clock())

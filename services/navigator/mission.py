@@ -67,7 +67,7 @@ class Mission:
     path: Path
     origin: LocalFrame | None = None
     plan: PlanParams | None = None
-    # The line's nudge (nav/nudge, through the supervisor's checks): the whole path is driven
+    # The line's nudge (supervisor/line_shift, through the supervisor's checks): the whole path is driven
     # moved by this; the segments stay as planned, so a return needs nothing else.
     nudge_east_m: float = 0.0
     nudge_north_m: float = 0.0

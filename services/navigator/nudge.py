@@ -1,6 +1,6 @@
 """Nudging the line (pure): the whole mission shifted to correct GNSS drift between days.
 
-A nudge (``nav/nudge``, accepted by the supervisor's checks) shifts the line the
+A nudge (``supervisor/line_shift``, accepted by the supervisor's checks) shifts the line the
 vehicle is on sideways by ``offset_m`` (+ left of its direction of travel). GNSS
 drift moves the world, not one row, so the shift is a translation of the whole
 mission, ``offset_m`` times the left normal of the active line where the vehicle
@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from rowpilot.protocol.messages import NavNudge, NudgeAction
+from rowpilot.protocol.messages import LineShift, NudgeAction
 from rowpilot.services.navigator.paths import ArcSegment, Path, PathSegment, Segment
 
 __all__ = ["Nudge", "apply_nudge", "translate_path"]
@@ -47,7 +47,7 @@ def translate_path(path: Path, nudge: Nudge) -> Path:
     return Path(tuple(_moved(s, nudge.east_m, nudge.north_m) for s in path.segments))
 
 
-def apply_nudge(current: Nudge, msg: NavNudge, line_angle_rad: float) -> Nudge:
+def apply_nudge(current: Nudge, msg: LineShift, line_angle_rad: float) -> Nudge:
     """The translation after ``msg``; ``line_angle_rad``: direction of travel on the active line
     (math angle). A shift moves along the line's left normal; a return goes back to the plan."""
     if msg.action is NudgeAction.RETURN:

@@ -82,7 +82,7 @@ NOMINAL_RATE_HZ: Final[dict[str, float]] = {
     Signal.NAV_STEER_REQUEST.path: 10.0,  # once per fix
     Signal.NAV_EVENTS.path: 1.0,
     Signal.NAV_PLAN.path: 0.2,
-    Signal.NAV_NUDGE.path: 1.0,  # an operator's nudges, through the supervisor
+    Signal.SUPERVISOR_LINE_SHIFT.path: 1.0,  # an operator's nudges, through the supervisor
     Signal.STEER_COMMAND.path: 50.0,
     Signal.STEER_STATUS.path: 50.0,
     Signal.SUPERVISOR_MODE.path: 50.0,  # mode_rate_hz, and every change

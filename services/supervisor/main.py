@@ -258,9 +258,9 @@ async def _requests(ctx: ServiceContext, shell: _Shell) -> None:
 
 async def _nudges(ctx: ServiceContext, shell: _Shell) -> None:
     """supervisor/nudge: the operator's line shifts, checked (services/supervisor/nudge.py) and
-    passed to the navigator on nav/nudge."""
+    passed to the navigator on supervisor/line_shift."""
     gate = NudgeGate(NudgeLimits.from_config(ctx.config))
-    out = ctx.bus.publisher(ctx.keys.key(Signal.NAV_NUDGE), block=True)  # none may be lost
+    out = ctx.bus.publisher(ctx.keys.key(Signal.SUPERVISOR_LINE_SHIFT), block=True)  # none may be lost
     inbox = ctx.bus.queryable(ctx.keys.key(Signal.SUPERVISOR_NUDGE), maxsize=16)
     async for req in inbox:
         try:

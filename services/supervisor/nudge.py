@@ -3,7 +3,7 @@
 An operator asks ``supervisor/nudge`` (a query, like ``supervisor/engage``) to
 shift the line by ``offset_m`` (+ left of the direction of travel) to correct
 GNSS drift between days, or to return to the line as planned. The supervisor
-accepts a nudge only within limits and publishes it on ``nav/nudge``; the
+accepts a nudge only within limits and publishes it on ``supervisor/line_shift``; the
 navigator applies it to the whole mission, stores it with the mission file and
 shows it in ``nav/state`` (docs/planning.md, "Nudge").
 
@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from rowpilot.protocol.messages import Mode, NavNudge, NudgeAction, NudgeReply, NudgeRequest
+from rowpilot.protocol.messages import Mode, LineShift, NudgeAction, NudgeReply, NudgeRequest
 from rowpilot.services.runtime.config import VehicleConfig
 
 __all__ = ["NudgeGate", "NudgeLimits"]
@@ -46,7 +46,7 @@ class NudgeGate:
         self.limits = limits
         self.total_m = total_m
 
-    def request(self, req: NudgeRequest, mode: Mode, now: float) -> tuple[NudgeReply, NavNudge | None]:
+    def request(self, req: NudgeRequest, mode: Mode, now: float) -> tuple[NudgeReply, LineShift | None]:
         lim = self.limits
         auto = Mode(mode) is Mode.AUTO
 
@@ -59,7 +59,7 @@ class NudgeGate:
                               f"{lim.max_step_in_auto_m:.3f} m at once): return in manual, or nudge back in steps")
             step, self.total_m = -self.total_m, 0.0
             return (NudgeReply(accepted=True, reason="returned to the planned line", total_m=0.0),
-                    NavNudge(stamp=now, action=NudgeAction.RETURN, offset_m=step, total_m=0.0,
+                    LineShift(stamp=now, action=NudgeAction.RETURN, offset_m=step, total_m=0.0,
                              requester=req.requester))
         offset = req.offset_m
         if not math.isfinite(offset) or offset == 0.0:
@@ -74,5 +74,5 @@ class NudgeGate:
                           "half the safe distance)")
         self.total_m += offset
         return (NudgeReply(accepted=True, reason=f"line shifted {offset:+.3f} m", total_m=self.total_m),
-                NavNudge(stamp=now, action=NudgeAction.SHIFT, offset_m=offset, total_m=self.total_m,
+                LineShift(stamp=now, action=NudgeAction.SHIFT, offset_m=offset, total_m=self.total_m,
                          requester=req.requester))

@@ -31,7 +31,7 @@ EXAMPLES: dict[Signal, object] = {
     Signal.NAV_STEER_REQUEST: m.SteerRequest(stamp=STAMP, angle_deg=-3.5, rate_radps=0.4,
                                              controller="rowpilot", curvature_1pm=0.0),
     Signal.NAV_EVENTS: m.NavEvent(stamp=STAMP, kind=m.NavEventKind.ROW_STARTED, segment=2, row=1),
-    Signal.NAV_NUDGE: m.NavNudge(stamp=STAMP, action=m.NudgeAction.SHIFT, offset_m=0.05, total_m=0.05,
+    Signal.SUPERVISOR_LINE_SHIFT: m.LineShift(stamp=STAMP, action=m.NudgeAction.SHIFT, offset_m=0.05, total_m=0.05,
                                  requester="laptop"),
     Signal.NAV_PLAN: m.NavPlan(stamp=STAMP, mission_id="orchard-3rows",
                                segments=[m.PlanSegment(kind="row", row=0, points=[(0.0, 0.0), (0.0, 70.0)])]),
