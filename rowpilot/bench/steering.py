@@ -91,6 +91,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=1, help="plant noise seed")
     parser.add_argument("--realtime-priority", type=int, default=0, metavar="N",
                         help="run the bridge SCHED_FIFO at priority N (needs CAP_SYS_NICE; default 0: normal)")
+    parser.add_argument("--vehicle", choices=("wheeled", "isobus"), default="wheeled",
+                        help="wheeled: the ECU through bridge-can (default); isobus: the steer-ready tractor "
+                             "through bridge-isobus (rowpilot/bench/steering_isobus.py)")
+    from rowpilot.bench import steering_isobus
+
+    steering_isobus.add_arguments(parser)
 
 
 def _free_port() -> int:
@@ -110,6 +116,10 @@ def _start_load() -> subprocess.Popen:
 
 
 async def run(args: argparse.Namespace) -> dict:
+    if getattr(args, "vehicle", "wheeled") == "isobus":
+        from rowpilot.bench import steering_isobus
+
+        return await steering_isobus.run(args)
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     router = open_session(ZenohSettings(mode=ZenohMode.ROUTER, connect=(), listen=(endpoint,)))
     load = None if args.no_load else _start_load()
