@@ -575,3 +575,19 @@ def test_web_exits_2_when_its_port_is_taken(tmp_path):
                               "--connect", "tcp/127.0.0.1:9"], capture_output=True, text=True, timeout=30)
     assert out.returncode == 2, out.stderr
     assert f"cannot listen on 127.0.0.1:{port}" in out.stderr
+
+
+@pytest.mark.parametrize("host, ok", [("127.0.0.1:8080", True), ("localhost:8080", True), ("[::1]:8080", True),
+                                      ("192.168.1.20", True), ("evil.example:8080", False),
+                                      ("rebind.attacker.test", False)])
+def test_only_addresses_and_this_machine_are_served(host, ok):
+    assert server.host_allowed(host) is ok
+
+
+async def test_a_rebound_name_is_refused(web_client):
+    client, *_ = web_client
+    r = await client.get("/", headers={"Host": "rebind.attacker.test"})
+    assert r.status == 421
+    r = await client.post("/api/login", json={"secret": "x"}, headers={"Host": "rebind.attacker.test",
+                                                                     "Origin": "http://rebind.attacker.test"})
+    assert r.status == 421

@@ -28,11 +28,13 @@ import asyncio
 import collections
 import contextlib
 import hmac
+import ipaddress
 import json
 import logging
 import math
 import secrets
 import signal
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -220,6 +222,7 @@ class Hub:
         self.pushes = 0
         self.read_only = False
         self.fatal = ""  # why the server stopped by itself (a Zenoh config that cannot work)
+        self._tasks: list[asyncio.Task[None]] = []
 
     # -- Zenoh --
 
@@ -232,7 +235,7 @@ class Hub:
         for sig in (Signal.NAV_STATE, Signal.SUPERVISOR_ALARM, Signal.SUPERVISOR_EVENTS):
             expr = KeySpace(self.vehicle).key(sig) if self.vehicle else f"rowpilot/*/{sig.path}"
             inbox = bus.subscribe(expr, maxsize=4, overflow=Overflow.DROP_OLDEST)
-            asyncio.get_running_loop().create_task(self._forward(inbox))
+            self._tasks.append(asyncio.get_running_loop().create_task(self._forward(inbox)))
 
     async def _forward(self, inbox: Inbox[Any]) -> None:
         with contextlib.suppress(EOFError):
@@ -387,8 +390,24 @@ def _same_origin(request: web.Request) -> bool:
     return urlsplit(origin).netloc == request.host
 
 
+def host_allowed(host: str) -> bool:
+    """The Host a browser asked for: an IP address, ``localhost`` or this machine's
+    name. A page of another site that got its name pointed at this server (DNS
+    rebinding) asks for that name instead, and is refused."""
+    name = urlsplit(f"//{host}").hostname or ""
+    if name in ("localhost", socket.gethostname().lower(), socket.getfqdn().lower()):
+        return True
+    try:
+        ipaddress.ip_address(name)
+    except ValueError:
+        return False
+    return True
+
+
 @web.middleware
 async def _headers(request: web.Request, handler):
+    if not host_allowed(request.host):
+        return web.Response(status=421, text="rowpilot web: use this server's address or localhost\n")
     resp = await handler(request)
     resp.headers.setdefault("Content-Security-Policy", CSP)
     resp.headers.setdefault("X-Content-Type-Options", "nosniff")
