@@ -92,3 +92,39 @@ async def test_rtcm_serial_to_the_receiver_through_gnss(tmp_path, router_endpoin
         bus.close()
         radio.close()
         rover.close()
+
+
+@pytest.mark.integration
+async def test_base_station_publishes_its_receivers_rtcm(tmp_path, router_endpoint, processes) -> None:
+    """rowpilot gnss --base-station: the base receiver's RTCM among its NMEA goes
+    out on gnss/rtcm (source base), its fixes still come out, nothing is
+    written back to it."""
+    from rowpilot.protocol.nmea import build_sentence
+
+    dev = PtyDevice(tmp_path / "ttyBASE")
+    keys = KeySpace("basestation")
+    bus = await ZenohBus.connect(ZenohSettings(connect=(router_endpoint,)))
+    try:
+        rtcm = bus.subscribe(keys.key(Signal.GNSS_RTCM), maxsize=256)
+        fixes = bus.subscribe(keys.key(Signal.GNSS_FIX), maxsize=256)
+        processes.rowpilot("gnss", "--vehicle", keys.vehicle, "--port", str(dev.link), "--base-station",
+                           "--connect", router_endpoint, "--log-level", "WARNING")
+        sent = [frame(1005, 17), frame(1077, 150, 5)]
+        got: list[bytes] = []
+        deadline, k = time.monotonic() + 20, 0
+        while (len(got) < 4 or fixes.get_nowait() is None) and time.monotonic() < deadline:
+            k += 1
+            t = f"1200{k % 60:02d}.00"
+            dev.write(build_sentence(f"GNRMC,{t},A,3954.00000,N,11618.00000,E,0.0,0.0,131226,,,R,V") + sent[0]
+                      + build_sentence(f"GNGGA,{t},3954.00000,N,11618.00000,E,4,12,0.7,50.0,M,0.0,M,1.0,0001")
+                      + sent[1])
+            await asyncio.sleep(0.2)
+            while (s := rtcm.get_nowait()) is not None:
+                msg = m.decode(s.payload, m.RtcmFrames)
+                assert msg.source == "base"
+                got += msg.frames
+        assert len(got) >= 4 and set(got) == set(sent)
+        assert dev.read_available() == b""  # a base takes no corrections in
+    finally:
+        bus.close()
+        dev.close()

@@ -21,6 +21,7 @@ from rowpilot.protocol import messages as m
 from rowpilot.protocol.keys import Signal
 from rowpilot.protocol.nmea import EpochAssembler, EpochAssemblerParams, NmeaDecoder
 from rowpilot.services.gnss.core import GnssCore, GnssParams, RtcmForwarder
+from rowpilot.services.ntrip.core import CorrectionsState
 from rowpilot.services.runtime.bus import Overflow
 from rowpilot.services.runtime.errors import DeviceError
 from rowpilot.services.runtime.serial_link import SerialLink, SerialSettings
@@ -38,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--origin", metavar="LAT,LON[,ALT]",
                         help="local frame origin in deg, deg, m (overrides the config's gnss.origin_*): "
                              "the mission's, so that positions and its path share one frame")
+    parser.add_argument("--base-station", action="store_true", default=None,
+                        help="publish the receiver's own RTCM output on gnss/rtcm (a base for rovers)")
 
 
 def _origin(value: str) -> dict[str, float]:
@@ -54,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
     def overrides(cfg: VehicleConfig) -> VehicleConfig:
         origin = _origin(args.origin) if args.origin else {}
         g = replace_section(cfg.gnss, source="--origin" if origin else "override",
-                            port=args.port or cfg.gnss.port, baud=args.baud or cfg.gnss.baud, **origin)
+                            port=args.port or cfg.gnss.port, baud=args.baud or cfg.gnss.baud,
+                            base_station=bool(args.base_station) or cfg.gnss.base_station, **origin)
         return replace_section(cfg, gnss=g)
 
     return run_service("gnss", args, main, adjust=overrides)
@@ -110,11 +114,21 @@ async def main(ctx: ServiceContext) -> None:
             if sky is not None:
                 sky_pub.send(sky)
 
+    base = CorrectionsState("base", mountpoint=g.port) if g.base_station else None
+    rtcm_pub = ctx.bus.publisher(ctx.keys.key(Signal.GNSS_RTCM)) if base is not None else None
+    corrections_pub = ctx.bus.publisher(ctx.keys.key(Signal.GNSS_CORRECTIONS)) if base is not None else None
+
     def on_data(data: bytes, stamp: float) -> None:
         # The hot path: bytes -> sentences -> epoch -> put, nothing else.
         assembler.activity(stamp)
         for msg, size in decoder.feed_sized(data):
             publish(assembler.feed(msg, stamp, size))
+        if base is not None and b"\xd3" in data:
+            # A base receiver's RTCM among its NMEA (the NMEA framer drops it as garbage).
+            frames = base.feed(data, stamp)
+            if frames:
+                base.seq += 1
+                rtcm_pub.send(m.RtcmFrames(stamp=stamp, source="base", seq=base.seq, frames=tuple(frames)))
 
     def on_state(up: bool, why: str) -> None:
         ctx.diag.status = "ok" if up else "device_lost"
@@ -124,17 +138,27 @@ async def main(ctx: ServiceContext) -> None:
     log.info("gnss: reading %s at %d baud", g.port, g.baud)
 
     async def poll() -> None:
+        reported = ctx.clock()
         while True:
             await asyncio.sleep(POLL_PERIOD_S)
             publish(assembler.poll(ctx.clock()))
             _export(ctx, decoder, assembler)  # counters for diagnostics, off the hot path
+            if base is not None and ctx.clock() - reported >= 1.0:
+                reported = now = ctx.clock()
+                base.connected = link.connected
+                base.state = "streaming" if base.last_frame_at is not None and now - base.last_frame_at < 10.0 \
+                    else ("connecting" if link.connected else "device_lost")
+                corrections_pub.send(base.report(now, now))
 
     forwarder = RtcmForwarder()
-    rtcm_in = ctx.bus.subscribe(ctx.keys.key(Signal.GNSS_RTCM), maxsize=64, overflow=Overflow.DROP_OLDEST)
 
     async def corrections() -> None:
         # gnss/rtcm (rowpilot ntrip, a base station, a radio, a file) to the
-        # receiver: this service owns the port, so it writes them.
+        # receiver: this service owns the port, so it writes them. A base
+        # station publishes gnss/rtcm and takes none.
+        if base is not None:
+            return
+        rtcm_in = ctx.bus.subscribe(ctx.keys.key(Signal.GNSS_RTCM), maxsize=64, overflow=Overflow.DROP_OLDEST)
         async for sample in rtcm_in:
             msg = ctx.decode(sample, m.RtcmFrames, "gnss/rtcm")
             ctx.diag.set_drops("gnss/rtcm", rtcm_in.dropped)

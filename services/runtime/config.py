@@ -114,6 +114,10 @@ class GnssConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_onl
     port: str = "/dev/ttyUSB0"
     baud: Annotated[int, Meta(gt=0, description="a baud rate")] = 115200
     rate_hz: Annotated[float, Meta(gt=0.0, le=100.0)] = 10.0
+    # Base station (docs/ntrip.md): publish the RTCM 3 frames the receiver
+    # sends among its NMEA on gnss/rtcm (source "base"), for rovers on the farm
+    # network. A base does not also take gnss/rtcm in (it would echo its own).
+    base_station: bool = False
     # Local frame origin; NaN = take the first RTK-fixed position (checked below:
     # a range would refuse the NaN).
     origin_lat_deg: Annotated[float, Meta(extra={"nan": "take the first RTK fix"})] = math.nan
