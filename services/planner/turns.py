@@ -23,6 +23,7 @@
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from dataclasses import dataclass
 
@@ -256,17 +257,14 @@ def swath_turn(end: tuple[float, float], end_angle: float, start: tuple[float, f
     return b.segments
 
 
-def _omega_end(w_unused: float, r: float, g: float, beta: float) -> tuple[float, float]:
-    """(lateral, along) of an omega's end from a start at the origin heading +y, the next swath to the right."""
-    b = Builder.at(0.0, 0.0, math.pi / 2.0)
-    b.arc(r, beta)  # away (left)
-    b.line(g)
-    b.arc(r, -(math.pi + 2.0 * beta))
-    b.line(g)
-    b.arc(r, beta)
-    return b.x, b.y
+def _omega_end(r: float, g: float, beta: float) -> tuple[float, float]:
+    """(lateral, along) of an omega's end from a start at the origin heading +y, the next swath to
+    the right: away (left) by beta, the gap, the loop right by 180 + 2 beta, the gap, left by beta."""
+    x, y, _ = _simulate(0.0, 0.0, math.pi / 2.0, r, "LSRSL", (beta, g / r, math.pi + 2.0 * beta, g / r, beta))
+    return x, y
 
 
+@functools.lru_cache(maxsize=4096)
 def omega_beta(lateral_m: float, radius_m: float, gap_m: float = 0.0) -> float:
     """The outward angle of an omega turn to a swath ``lateral_m`` away (< 2 r), with straights of
     ``gap_m`` at both curvature reversals: cos(beta) = (w + 2 r) / (4 r) without gaps, else by bisection."""
@@ -276,7 +274,7 @@ def omega_beta(lateral_m: float, radius_m: float, gap_m: float = 0.0) -> float:
     lo, hi = 0.0, math.pi / 2.0  # the end's lateral offset shrinks as beta grows
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        if _omega_end(w, r, gap_m, mid)[0] > w:
+        if _omega_end(r, gap_m, mid)[0] > w:
             lo = mid
         else:
             hi = mid
