@@ -144,10 +144,10 @@ def _vehicle(args: argparse.Namespace, spec_type):
 
         cfg = load_vehicle_config(FilePath(args.config))
         kind = kind or cfg.kind
-        if cfg.kind is VehicleKind.WHEELED:
-            radius = cfg.wheeled.min_turn_radius_m
-        else:
+        if cfg.kind is VehicleKind.TRACKED:
             radius = cfg.tracked.track_distance_m / 2.0
+        else:  # wheeled, or an ISOBUS tractor (a wheeled chassis)
+            radius = cfg.wheeled.min_turn_radius_m
     base = spec_type.default(kind or VehicleKind.WHEELED)
     return spec_type(base.kind, args.width if args.width is not None else base.working_width_m,
                      args.turn_radius if args.turn_radius is not None else (radius or base.min_turn_radius_m),
