@@ -3,7 +3,7 @@
 Real processes over Zenoh on loopback (:class:`rowpilot.bench.safety.VehicleRig`:
 the simulator with its CAN bus tap, ``gnss``, ``compass``, ``navigator``,
 ``steering``, ``bridge-can`` and ``supervisor``). On every key one of them
-subscribes to, and as ``supervisor/engage`` queries, this throws malformed JSON,
+subscribes to, and as ``supervisor/engage`` and ``supervisor/nudge`` queries, this throws malformed JSON,
 wrong types, NaN/Inf (``1e999`` and strings), payloads nested 1000 deep,
 payloads of 2 and 10 MB (valid messages padded: the caps alone refuse them), a
 burst of 40 x 10 MB, forged and replayed grants and commands, and a flood of
@@ -66,6 +66,12 @@ INPUTS: dict[Signal, tuple[str, ...]] = {
     Signal.STEER_STATUS: ("steering", "supervisor"),
     Signal.SUPERVISOR_MODE: ("bridge-can",),
     Signal.SIM_CONTROL: ("sim",),
+    Signal.SUPERVISOR_LINE_SHIFT: ("navigator",),
+}
+# The supervisor's queryables: the request type, and the reply type it answers with.
+QUERIES: dict[Signal, tuple[type, type]] = {
+    Signal.SUPERVISOR_ENGAGE: (m.EngageRequest, m.EngageReply),
+    Signal.SUPERVISOR_NUDGE: (m.NudgeRequest, m.NudgeReply),
 }
 PROCESSES = ("sim", *SERVICES)
 HUGE_MB = (2, 10)
@@ -98,8 +104,19 @@ def _wrong(value):
     return next(bad for tp, bad in WRONG.items() if isinstance(value, tp))
 
 
+def _plainly_valid(payload: bytes, msg_type: type) -> bool:
+    """Whether msgspec alone (no caps) takes ``payload`` as ``msg_type``: "{}" is a
+    valid nudge request (every field has a default), so it is no hostile one."""
+    try:
+        msgspec.json.decode(payload, type=msg_type)
+    except Exception:  # noqa: BLE001 - RecursionError included: that one is ours to refuse
+        return False
+    return True
+
+
 def hostile(signal: Signal) -> list[bytes]:
     """Small payloads of every kind that are no valid message for ``signal``."""
+    msg_type = QUERIES[signal][0] if signal in QUERIES else m.SIGNAL_TYPES[signal]
     doc = _doc(signal)
     out = list(MALFORMED)
     out.append(json.dumps({k: _wrong(v) for k, v in doc.items()}).encode())
@@ -107,13 +124,14 @@ def hostile(signal: Signal) -> list[bytes]:
     for k in [k for k, v in doc.items() if isinstance(v, float)]:
         out += [json.dumps({**doc, k: "@"}).encode().replace(b'"@"', lit) for lit in NON_FINITE]
     valid = m.encode(EXAMPLES[signal])
-    out += [DEEP_OBJECTS, DEEP_ARRAYS, valid[:-1] + b',"x":' + DEEP_ARRAYS + b"}"]
-    return out
+    out = [p for p in out if not _plainly_valid(p, msg_type)]
+    return out + [DEEP_OBJECTS, DEEP_ARRAYS, valid[:-1] + b',"x":' + DEEP_ARRAYS + b"}"]
 
 
 def huge(signal: Signal, mb: int) -> bytes:
     """A valid message of ``signal`` padded with an unknown field to ``mb`` MB:
-    only the payload cap keeps it out (sim/control: one that changes nothing)."""
+    only the payload cap keeps it out (an engage request for auto, a nudge, a
+    line shift: each would act if admitted; sim/control: one that changes nothing)."""
     valid = m.encode(m.SimControl(stamp=time.time()) if signal is Signal.SIM_CONTROL else EXAMPLES[signal])
     return valid[:-1] + b',"pad":"' + b"x" * (mb * 1024 * 1024) + b'"}'
 
@@ -123,12 +141,14 @@ def test_the_hostile_payloads_are_no_valid_message():
     would be a failure of the guarded path, not of the test."""
     for signal in INPUTS:
         msg_type = m.SIGNAL_TYPES[signal]
+        assert len(hostile(signal)) >= 20, signal
         for payload in hostile(signal) + [huge(signal, mb) for mb in HUGE_MB]:
             with pytest.raises(MessageDecodeError):
                 m.decode(payload, msg_type, signal.path)
-    for payload in hostile(Signal.SUPERVISOR_ENGAGE):
-        with pytest.raises(MessageDecodeError):
-            m.decode(payload, m.EngageRequest)
+    for signal, (request, _reply) in QUERIES.items():
+        for payload in hostile(signal) + [huge(signal, mb) for mb in HUGE_MB]:
+            with pytest.raises(MessageDecodeError):
+                m.decode(payload, request)
 
 
 # The flooder: its own process and Zenoh session (client, loopback, no scouting),
@@ -241,11 +261,11 @@ def _alive(rig: VehicleRig) -> None:
     assert not missing, f"liveliness tokens gone: {missing}"
 
 
-async def _queries(rig: VehicleRig, payloads: list[bytes]) -> list[m.EngageReply]:
+async def _queries(rig: VehicleRig, payloads: list[bytes], signal: Signal = Signal.SUPERVISOR_ENGAGE) -> list:
     replies = []
     for payload in payloads:
-        for raw in await rig.bus.query(rig.keys.key(Signal.SUPERVISOR_ENGAGE), payload, timeout_s=0.5):
-            replies.append(m.decode(raw, m.EngageReply))
+        for raw in await rig.bus.query(rig.keys.key(signal), payload, timeout_s=0.5):
+            replies.append(m.decode(raw, QUERIES[signal][1]))
     return replies
 
 
@@ -292,11 +312,11 @@ async def test_hostile_inputs_change_nothing(rig):
             await asyncio.sleep(0.05)
         signal, n, mb = BURST
         _publish_huge(rig, signal, huge(signal, mb), n)
-        replies = await _queries(rig, hostile(Signal.SUPERVISOR_ENGAGE))
-        assert replies and all(not r.accepted and r.reason.startswith("bad request") for r in replies)
-        engage_auto = m.encode(m.EngageRequest(mode=Mode.AUTO, requester="fuzz"))
-        assert await _queries(rig, [engage_auto[:-1] + b',"pad":"' + b"x" * (mb << 20) + b'"}'
-                                    for mb in HUGE_MB]) == []  # dropped at the edge: no reply, no engagement
+        for signal in QUERIES:
+            replies = await _queries(rig, hostile(signal), signal)
+            assert replies and all(not r.accepted and r.reason.startswith("bad request") for r in replies)
+            # A valid request, padded: dropped at the edge, so no reply (no engagement, no nudge).
+            assert await _queries(rig, [huge(signal, mb) for mb in HUGE_MB], signal) == []
 
         # Forged grants and commands (no key), a real grant replayed (its challenge
         # long expired), each at 50 Hz for a second.
@@ -384,8 +404,8 @@ async def test_hostile_inputs_change_nothing(rig):
             for payload in hostile(signal):
                 pub.put(payload)
             await asyncio.sleep(0.05)
-        replies = await _queries(rig, hostile(Signal.SUPERVISOR_ENGAGE)[:8])
-        assert all(not r.accepted for r in replies)
+        for signal in QUERIES:
+            assert not any(r.accepted for r in await _queries(rig, hostile(signal)[:8], signal))
         await asyncio.sleep(0.5)
         await rig.ask(Mode.MANUAL)
         await asyncio.sleep(0.3)
