@@ -15,7 +15,7 @@ left and that the private dockerd is stopped.
 
 The tracked sprayer's run also kills the navigator twice during the mission:
 ``docker kill`` (an operator's kill: Docker then leaves the container stopped,
-by design, until ``docker-compose start``), and a SIGKILL of its process from
+by design, until started again: ``docker start``), and a SIGKILL of its process from
 the host (a crash, as the OOM killer or a fault would: the restart policy brings
 the container back). Each time the supervisor must be in manual within 250 ms,
 and auto must be engaged again once the navigator is back.
@@ -448,8 +448,12 @@ def run_mission(engine: de.Engine, tmp: Path, profile: Profile, *, kills: bool) 
                         state = compose.inspect("navigator")
                         assert not state["State"]["Running"], state["State"]
                         assert state["RestartCount"] == hit["restarts_before"], state["RestartCount"]
-                        compose("start", "navigator")
-                        hit["back_by"] = "docker-compose start"
+                        # What `docker-compose start navigator` does, through the API
+                        # (milliseconds, where the compose command takes a second or
+                        # more: the vehicle drives on in manual meanwhile).
+                        status, body = engine.api("POST", f"/containers/{state['Id']}/start")
+                        assert status == 204, (status, body)
+                        hit["back_by"] = "docker start"
                     else:
                         hit["restarted_by_policy_after_s"] = round(
                             _wait_running_again(compose, hit["restarts_before"]), 2)

@@ -12,7 +12,9 @@ and no network reach beyond this machine:
   restored on stop should anything else have changed it);
 - ``--ip=127.0.0.1``: a published port without an address binds loopback only;
 - ``--bridge=none``: no default docker0 bridge; compose's own bridge network is
-  the only one, and image builds run with ``--network none``.
+  the only one, and image builds run with ``--network none``;
+- its HTTP(S) proxy is a closed port on 127.0.0.1: an image pull (a missing
+  image) fails at once, without a DNS query or a packet to a registry.
 
 No registry is needed: the base image comes from deploy/build-base-image.sh
 (Debian packages through debootstrap, cached as a tar) unless ``ROWPILOT_BASE``
@@ -45,6 +47,7 @@ OFFLINE_BASE = "rowpilot-base:bookworm"
 START_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 60.0
 IP_FORWARD = Path("/proc/sys/net/ipv4/ip_forward")
+NO_REGISTRY = "http://127.0.0.1:9"  # the discard port: nothing listens
 # What the image build needs of the checkout (deploy/Dockerfile's COPY sources).
 CONTEXT_PARTS = ("pyproject.toml", "README.md", ".dockerignore", "rowpilot", "protocol", "services", "bridge", "sim",
                  "deploy")
@@ -223,8 +226,12 @@ def start_private_dockerd() -> Engine:
     before = IP_FORWARD.read_text().strip() if IP_FORWARD.exists() else None
     log = open(root / "dockerd.log", "wb")
     t0 = time.monotonic()
+    # No registry is ever asked: a pull (an image missing by mistake) goes to a
+    # closed port on loopback instead of resolving and dialling a registry.
+    env = {k: v for k, v in os.environ.items() if not k.lower().endswith("_proxy")}
+    env.update(HTTP_PROXY=NO_REGISTRY, HTTPS_PROXY=NO_REGISTRY, NO_PROXY="")
     proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+                            start_new_session=True, env=env)
     log.close()
     engine = Engine(f"unix://{sock}", True, root, proc, before)
     deadline = time.monotonic() + START_TIMEOUT_S
