@@ -242,8 +242,9 @@ def _hub(clock: Clock, bus: FakeBus, web: WebConfig = WebConfig()) -> server.Hub
     return hub
 
 
-async def _publish(bus: FakeBus, clock: Clock, xte: float) -> None:
-    for sig in (Signal.GNSS_FIX, Signal.SUPERVISOR_MODE, Signal.STEER_COMMAND, Signal.STEER_STATUS, Signal.NAV_PLAN):
+async def _publish(bus: FakeBus, clock: Clock, xte: float, *, plan: bool = True) -> None:
+    for sig in (Signal.GNSS_FIX, Signal.SUPERVISOR_MODE, Signal.STEER_COMMAND, Signal.STEER_STATUS,
+                *([Signal.NAV_PLAN] if plan else [])):
         bus.deliver(KEYS.key(sig), m.encode(EXAMPLES[sig]))
     nav = EXAMPLES[Signal.NAV_STATE]
     bus.deliver(KEYS.key(Signal.NAV_STATE), m.encode(m.NavState(
@@ -591,3 +592,70 @@ async def test_a_rebound_name_is_refused(web_client):
     r = await client.post("/api/login", json={"secret": "x"}, headers={"Host": "rebind.attacker.test",
                                                                      "Origin": "http://rebind.attacker.test"})
     assert r.status == 421
+
+
+@pytest.mark.integration
+async def test_a_client_that_stops_reading_a_real_socket_never_slows_the_others():
+    """Over real TCP: a WebSocket client that never reads (small receive buffer)
+    while a big plan is sent fills its socket; its sender blocks, its slot skips
+    states; the other page keeps getting every push at once."""
+    import base64
+    import os
+    import socket
+
+    import aiohttp
+
+    clock = Clock()
+    bus = FakeBus(clock=clock)
+    hub = _hub(clock, bus)
+    srv = server.WebServer(hub, engage_timeout_s=0.2)
+    url = await srv.start("127.0.0.1", 0)
+    port = int(url.rsplit(":", 1)[1].rstrip("/"))
+    # A plan of about 1.4 MB (600 rows of 200 points): far more than the stalled page's buffers.
+    segs = [m.PlanSegment(kind="row", row=i, points=[(i * 3.0, j * 0.5) for j in range(200)]) for i in range(600)]
+    bus.deliver(KEYS.key(Signal.NAV_PLAN), m.encode(m.NavPlan(stamp=T0, mission_id="big", segments=segs)))
+    await _publish(bus, clock, 0.0, plan=False)
+    raw = socket.socket()
+    raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    raw.setblocking(False)
+    loop = asyncio.get_running_loop()
+    await loop.sock_connect(raw, ("127.0.0.1", port))
+    key = base64.b64encode(os.urandom(16)).decode()
+    await loop.sock_sendall(raw, (f"GET /ws HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
+                                  f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                                  "Sec-WebSocket-Version: 13\r\n\r\n").encode())
+    try:
+        async with aiohttp.ClientSession() as session:
+            async with session.ws_connect(f"http://127.0.0.1:{port}/ws", max_msg_size=0) as fast:
+                for _ in range(50):
+                    if len(hub.pages) == 2:
+                        break
+                    await asyncio.sleep(0.02)
+                assert len(hub.pages) == 2
+                # The stalled page's link is slow as well: a small send buffer on the server side.
+                [slow] = [p for p in hub.pages if p.transport.get_extra_info("peername") == raw.getsockname()]
+                slow.transport.get_extra_info("socket").setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+                delays = []
+                states = 0
+                for i in range(30):
+                    clock.t += 0.1
+                    await _publish(bus, clock, 0.001 * i, plan=False)
+                    t0 = loop.time()
+                    hub.push(clock.t)
+                    while True:  # the fast page gets this push (after the plan, the first time)
+                        msg = await asyncio.wait_for(fast.receive(), 5.0)
+                        doc = json.loads(msg.data)
+                        if doc["type"] == "state" and doc["state"]["nav"]["xte_m"] == round(0.001 * i, 4):
+                            break
+                    delays.append(loop.time() - t0)
+                    states += 1
+                    await asyncio.sleep(0.1)
+                stalled = [p for p in hub.pages if p.skipped > 0]
+                assert stalled == [slow] and slow.sent <= 2  # at most the track and history went out
+    finally:
+        raw.close()
+        await srv.close()
+    assert states == 30
+    assert sorted(delays)[len(delays) // 2] < 0.1 and max(delays[1:]) < 0.5, delays  # the first carries the plan
+    # The page that does not read is behind: it skipped states and holds only the newest.
+    assert stalled[0].skipped >= 25

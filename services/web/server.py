@@ -151,8 +151,9 @@ class Page:
     """One open WebSocket: its choice of vehicle, its login and the newest message
     waiting for it (one slot: a page that reads slowly skips, never queues)."""
 
-    def __init__(self, ws: Any, sid: str | None, vehicle: str | None) -> None:
+    def __init__(self, ws: Any, sid: str | None, vehicle: str | None, transport: Any = None) -> None:
         self.ws = ws
+        self.transport = transport  # the page's connection (peer address; tests shrink its buffers)
         self.sid = sid
         self.vehicle = vehicle  # chosen in the picker; None: the server's default
         self.shown: str | None = None  # the vehicle whose plan/track/history it has
@@ -540,7 +541,7 @@ class WebServer:
             return web.json_response({"ok": False, "error": "log in to view"}, status=401)
         ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=4096)
         await ws.prepare(request)
-        page = Page(ws, sid, request.query.get("vehicle") or None)
+        page = Page(ws, sid, request.query.get("vehicle") or None, request.transport)
         hub.pages.add(page)
         sender = asyncio.get_running_loop().create_task(page.send_loop())
         sender.add_done_callback(lambda t: t.cancelled() or t.exception() is None or
