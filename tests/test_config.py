@@ -225,7 +225,7 @@ def test_cross_field_rules_name_the_file(tmp_path, section, needle):
     ({"supervisor": {"required_services": ["gnss", "bad name"]}},
      "v.toml: supervisor.required_services[1] = 'bad name' must be a service name (no spaces or * $ / ? #)"),
     ({"compass": {"protocol": "ascii"}}, "v.toml: compass.protocol = 'ascii' must be one of 'tcm', 'nmea'"),
-    ({"gnss": {"bauds": 1, "port2": "x"}}, "v.toml: unknown key(s) gnss.bauds, gnss.port2 (known: baud,"),
+    ({"gnss": {"bauds": 1, "port2": "x"}}, "v.toml: unknown key(s) gnss.bauds, gnss.port2 (known: base_station, baud,"),
     ({"mystery": {}}, "v.toml: unknown key(s) mystery (known: antenna, can,"),
 ])
 def test_error_messages_are_one_clear_line(doc, message):
