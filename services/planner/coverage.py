@@ -52,8 +52,8 @@ from rowpilot.protocol.messages import VehicleKind
 from rowpilot.services.navigator.curves import arc_chain
 from rowpilot.services.navigator.paths import Path, PathSegment, Segment, SegmentKind
 from rowpilot.services.planner.boundary import Field, _parts
-from rowpilot.services.planner.turns import (Builder, TurnKind, dubins, omega_depth, swath_turn, turn_kind_for,
-                                            turn_length)
+from rowpilot.services.planner.turns import (Builder, TurnKind, _quarter_reach, dubins, omega_depth, swath_turn,
+                                            turn_kind_for, turn_length)
 from rowpilot.services.runtime.errors import ServiceError
 
 __all__ = ["CoverageError", "CoveragePlan", "PlannerParams", "Swath", "VehicleSpec", "baseline_params",
@@ -82,6 +82,9 @@ class VehicleSpec:
     # lock there: 1.1 rad at the ECU's 0.576 rad/s is 1.9 s, 4 m at 8 km/h; without it the
     # tractor runs 0.5 m wide and trips the safe distance in the lockstep simulator).
     reversal_gap_m: float = 0.0
+    # Wheeled: U-turn arcs entered and left with curvature in steps over this length (a clothoid
+    # approximated by arcs), so the wheels are not asked to jump from straight to full lock.
+    turn_ramp_m: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "kind", VehicleKind(self.kind))
@@ -89,7 +92,7 @@ class VehicleSpec:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise CoverageError(f"vehicle: {name} = {v!r} must be a positive number")
-        for name in ("pivot_offset_m", "reversal_gap_m"):
+        for name in ("pivot_offset_m", "reversal_gap_m", "turn_ramp_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v <= 50.0):
                 raise CoverageError(f"vehicle: {name} = {v!r} must be in [0, 50] m")
@@ -669,7 +672,8 @@ def _drive_cell(route: _Route, lines, cell_id: int, strips_idx: list[int], optio
                 if vehicle.tracked:
                     offsets = (transits.lead_room(pose[:2], pose[2]), transits.lead_room(s, ang + math.pi))
                 segs = swath_turn(pose[:2], pose[2], s, kind, vehicle.min_turn_radius_m, vehicle.pivot_offset_m,
-                                  pivot_offsets=offsets, reversal_gap_m=vehicle.reversal_gap_m)
+                                  smooth_m=vehicle.turn_ramp_m, pivot_offsets=offsets,
+                                  reversal_gap_m=vehicle.reversal_gap_m)
                 if not transits.inside(segs):
                     # Round an obstacle's side, or an edge too close: a transit (Dubins or visibility).
                     segs = transits.path(pose, (*s, ang))
@@ -777,7 +781,7 @@ def _turn_need_m(vehicle: VehicleSpec, params: PlannerParams) -> float:
     if vehicle.tracked:
         return vehicle.pivot_offset_m + 0.5
     if w >= 2.0 * r:
-        return r + 0.5
+        return _quarter_reach(r, vehicle.turn_ramp_m) + 0.5
     # Skip patterns keep one omega per cell (where one residue hands over to the next).
     return omega_depth(w, r, vehicle.reversal_gap_m) + 0.5
 

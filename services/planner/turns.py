@@ -96,7 +96,7 @@ def _ramped(radius: float, turn: float, smooth_m: float, steps: int = 4) -> list
     (the turn's end is re-joined by a straight or a snap of a few cm).
     """
     length = radius * abs(turn)
-    if smooth_m <= 0.0 or length < 4.0 * smooth_m:
+    if smooth_m <= 0.0 or length < 2.5 * smooth_m:
         return [(radius, turn)]
     sign = 1.0 if turn > 0 else -1.0
     piece = smooth_m / steps
@@ -110,6 +110,13 @@ def _ramped(radius: float, turn: float, smooth_m: float, steps: int = 4) -> list
     if middle <= 1e-6:
         return [(radius, turn)]
     return ramp + [(radius, sign * middle)] + list(reversed(ramp))
+
+
+def _quarter_reach(radius: float, smooth_m: float) -> float:
+    """How far sideways a (ramped) quarter turn of ``radius`` reaches."""
+    b = Builder.at(0.0, 0.0, 0.0)
+    b.arc(radius, math.pi / 2.0, SegmentKind.TURN, smooth_m)
+    return abs(b.y)
 
 
 def _mod(x: float) -> float:
@@ -237,8 +244,13 @@ def swath_turn(end: tuple[float, float], end_angle: float, start: tuple[float, f
         b.line_to(t2[0] + ux * pivot_offset_m, t2[1] + uy * pivot_offset_m, SegmentKind.HEADLAND)
         b.line_to(*t2, SegmentKind.HEADLAND)
     elif kind is TurnKind.U_TURN:
+        # Ramped quarters (curvature in steps over smooth_m) reach a little further sideways
+        # than r: the straight between them is shortened by as much, so the turn still lands.
+        reach = _quarter_reach(radius, smooth_m)
+        if w - 2.0 * reach < 0.0:
+            smooth_m, reach = 0.0, radius
         b.arc(radius, side * half, SegmentKind.TURN, smooth_m)
-        b.line(w - 2.0 * radius, SegmentKind.HEADLAND)
+        b.line(w - 2.0 * reach, SegmentKind.HEADLAND)
         b.arc(radius, side * half, SegmentKind.TURN, smooth_m)
     else:
         beta = omega_beta(w, radius, reversal_gap_m)
