@@ -403,9 +403,20 @@ def _kill_and_measure(laptop: Laptop, compose: Compose, how: str) -> dict[str, A
     else:  # the process dies as in a crash: SIGKILL from outside, not an operator's stop
         os.kill(before["State"]["Pid"], signal.SIGKILL)
     stamp, received, reason = laptop.manual_after(t_kill)
-    return {"how": how, "t_kill": t_kill, "manual_after_s": round(stamp - t_kill, 3),
-            "seen_on_laptop_after_s": round(received - t_kill, 3), "reason": reason,
-            "restarts_before": before["RestartCount"]}
+    hit = {"how": how, "t_kill": t_kill, "reason": reason, "restarts_before": before["RestartCount"]}
+    if how == "docker kill":
+        # From the request, the engine's own path (dockerd, containerd, the shim)
+        # counts too, which a starved CPU stretches; from the engine's "kill"
+        # event, the moment it signalled the process, only rowpilot's does.
+        time.sleep(0.5)
+        events = compose.engine.events(before["Id"], t_kill - 1.0, time.time())
+        signalled = [e["timeNano"] / 1e9 for e in events if e.get("Action") == "kill"]
+        assert signalled, events
+        hit["request_to_manual_s"] = round(stamp - t_kill, 3)
+        t_kill = signalled[0]
+    hit["manual_after_s"] = round(stamp - t_kill, 3)
+    hit["seen_on_laptop_after_s"] = round(received - t_kill, 3)
+    return hit
 
 
 def _wait_running_again(compose: Compose, restarts_before: int, timeout_s: float = 60.0) -> float:

@@ -36,6 +36,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -112,6 +113,21 @@ class Engine:
             return resp.status, (json.loads(data) if data.strip() else None)
         finally:
             conn.close()
+
+    def events(self, container: str, since: float, until: float) -> list[dict[str, Any]]:
+        """The engine's events of ``container`` between two UNIX times."""
+        sock_path = self.socket_path
+        if sock_path is None:
+            raise AssertionError(f"the API helper needs a unix socket, not {self.host}")
+        filters = urllib.parse.quote(json.dumps({"container": [container]}))
+        conn = _UnixHTTPConnection(sock_path)
+        try:
+            conn.request("GET", f"/events?since={since:.6f}&until={until:.6f}&filters={filters}",
+                         headers={"Host": "docker"})
+            data = conn.getresponse().read().decode()
+        finally:
+            conn.close()
+        return [json.loads(line) for line in data.splitlines() if line.strip()]
 
     def has_image(self, name: str) -> bool:
         return self.docker("image", "inspect", name, check=False, timeout=60).returncode == 0
