@@ -375,6 +375,11 @@ def follow(laptop: Laptop, laptop_file: Path, endpoint: str, vehicle: str, secon
         snap = monitor_once(laptop_file, endpoint, vehicle)
         if (snap.get("nav") or {}).get("done") or laptop.done_at is not None:
             return snap
+        # A snapshot every few seconds: each is a Python process (0.3-0.5 s of
+        # CPU), and the vehicle's services need the CPU more.
+        end = min(deadline, time.monotonic() + 3.0)
+        while laptop.done_at is None and time.monotonic() < end:
+            time.sleep(0.1)
     if until_done:
         raise AssertionError(f"mission not complete after {seconds:.0f} s (last engage reply: "
                              f"{laptop.last_reply}): {json.dumps(snap)[:3000]}")
