@@ -293,37 +293,47 @@ async def test_a_page_that_stops_reading_is_dropped_after_the_send_timeout(monke
         await page.send_loop()
 
 
-async def test_the_pump_pushes_on_a_new_nav_state_at_most_push_hz():
-    """A push follows each nav/state at once; more than push_hz triggers a second
-    are held so that no 1 s window holds more than push_hz pushes."""
+async def test_the_pump_pushes_each_nav_state_at_once_and_heals_after_an_extra_push():
+    """A 10 Hz nav/state is pushed as it arrives, also after an extra push (an
+    alarm) between two of them; a 30 Hz source is pushed at most 11 times a second."""
+    import time as _time
+
     bus = FakeBus()
     hub = _hub(Clock(), bus)
-    hub.clock = __import__("time").monotonic
+    hub.clock = _time.monotonic
     times: list[float] = []
     hub.push = lambda now: times.append(now)  # type: ignore[method-assign]
     stop = asyncio.Event()
     pump = asyncio.ensure_future(hub.pump(stop))
     nav = m.encode(EXAMPLES[Signal.NAV_STATE])
+    alarm = m.encode(EXAMPLES[Signal.SUPERVISOR_ALARM])
     loop = asyncio.get_running_loop()
+    lags: list[float] = []
     start = loop.time()
-    lags = []
-    # 30 Hz of nav/state for 1.5 s.
+    for i in range(30):  # 3 s at 10 Hz, an alarm 30 ms after the 10th
+        await asyncio.sleep(max(0.0, start + i * 0.1 - loop.time()))
+        before, sent = len(times), loop.time()
+        bus.deliver(KEYS.key(Signal.NAV_STATE), nav)
+        while len(times) == before and loop.time() - sent < 0.2:
+            await asyncio.sleep(0.001)
+        lags.append(loop.time() - sent)
+        if i == 10:
+            await asyncio.sleep(0.03)
+            bus.deliver(KEYS.key(Signal.SUPERVISOR_ALARM), alarm)
+    # Right after the extra push one state waits (< 90 ms), then the pushes are back on the stream.
+    assert sorted(lags)[len(lags) // 2] < 0.02, lags
+    assert max(lags[20:]) < 0.03, lags
+    # 30 Hz for 1.5 s: no two pushes closer than 0.9 period, at most 11 in any second.
+    times.clear()
+    start = loop.time()
     for i in range(45):
         await asyncio.sleep(max(0.0, start + i / 30 - loop.time()))
-        before = len(times)
         bus.deliver(KEYS.key(Signal.NAV_STATE), nav)
-        if i < 5:  # the first few go through at once
-            for _ in range(20):
-                await asyncio.sleep(0.001)
-                if len(times) > before:
-                    break
-            lags.append(len(times) > before)
     stop.set()
     await pump
-    assert all(lags)
-    for i in range(len(times)):
-        window = [t for t in times if times[i] <= t < times[i] + 1.0]
-        assert len(window) <= 10
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    assert min(gaps) >= server.PUSH_SPACING / 10.0 - 0.002
+    assert max(sum(1 for t in times if times[i] <= t < times[i] + 1.0) for i in range(len(times))) <= 12
 
 
 # -- HTTP -----------------------------------------------------------------------------

@@ -5,10 +5,10 @@ diag) feeds the monitor's model (:class:`Feed` into a :class:`Fleet`,
 services/monitor/). An aiohttp server serves the page and its assets from this
 package (no CDN, no build step) and pushes the newest state over a WebSocket:
 
-- **at most** ``[web] push_hz`` (10 Hz): a push follows a new ``nav/state`` (or
-  alarm or event) as soon as the previous push is a period old, and at least
-  every :data:`IDLE_PUSH_S` otherwise, so ages and the UNREACHABLE banner move
-  while nothing arrives;
+- **about** ``[web] push_hz`` (10 Hz): a push follows each new ``nav/state`` (or
+  alarm or event) at once, at least 0.9 period after the previous one
+  (:meth:`Hub.pump`), and at least every :data:`IDLE_PUSH_S` otherwise, so ages
+  and the UNREACHABLE banner move while nothing arrives;
 - **newest, never a backlog**: each page has one slot holding the newest
   message, and its own sender task; a page that reads slowly skips states
   (counted) and never delays the others or the server;
@@ -58,6 +58,7 @@ log = logging.getLogger(__name__)
 STATIC_DIR: Final = Path(__file__).resolve().parent / "static"
 COOKIE: Final = "rowpilot_session"
 IDLE_PUSH_S: Final = 0.25  # push this often at least, new data or not
+PUSH_SPACING: Final = 0.9  # pushes at least this many periods of push_hz apart (Hub.pump says why)
 SEND_TIMEOUT_S: Final = 10.0  # a page that takes longer to accept one message is dropped
 LOGIN_BACKOFF_S: Final = 1.0  # after a failed login, the next one waits this long (any client)
 # The track as the page draws it: a point every 0.5 m, the last 10 km.
@@ -264,15 +265,19 @@ class Hub:
     # -- the push --
 
     async def pump(self, stop: asyncio.Event) -> None:
-        """Push after every trigger (or IDLE_PUSH_S of none), never more than
-        ``push_hz`` pushes in any window of ``ceil(push_hz) / push_hz`` seconds
-        (1 s at 10 Hz). A sliding window, not a fixed period: a nav/state at 10 Hz
-        is pushed as it arrives, and an early one waits only by its jitter; a limit
-        of one push per 100 ms would phase-lock behind the stream instead, holding
-        every state for up to one period."""
-        count = max(1, math.ceil(self.cfg.push_hz))
-        window = count / self.cfg.push_hz
-        pushed: collections.deque[float] = collections.deque(maxlen=count)
+        """Push after every trigger (or IDLE_PUSH_S of none), at least
+        PUSH_SPACING / ``push_hz`` after the previous push.
+
+        The spacing is 10 % short of the period on purpose: a nav/state at
+        10 Hz is then pushed the moment it arrives, and after an extra push (an
+        alarm) the pushes fall back onto the stream within a few periods. A
+        limit at exactly the stream's rate (a 100 ms spacing, or 10 pushes in any
+        1 s window) cannot recover from any extra push or a receiver whose clock
+        runs a little fast: it phase-locks behind the stream and holds every
+        state for up to a period. A source faster than ``push_hz`` is pushed at
+        most ``push_hz / PUSH_SPACING`` times a second (11 at 10 Hz)."""
+        spacing = PUSH_SPACING / self.cfg.push_hz
+        last = -math.inf
         while not stop.is_set():
             trigger = self.trigger
             with contextlib.suppress(TimeoutError):
@@ -281,16 +286,14 @@ class Hub:
                         await trigger.get()
                     else:
                         await stop.wait()
-            if len(pushed) == count:
-                wait = pushed[0] + window - self.clock()
-                if wait > 0.0:
-                    await asyncio.sleep(wait)
+            wait = last + spacing - self.clock()
+            if wait > 0.0:
+                await asyncio.sleep(wait)
             if trigger is not None:
                 while trigger.get_nowait() is not None:
                     pass
-            now = self.clock()
-            pushed.append(now)
-            self.push(now)
+            last = self.clock()
+            self.push(last)
 
     def push(self, now: float) -> None:
         """Drain the feed, encode each vehicle once, offer every page its vehicle's."""
