@@ -45,7 +45,15 @@ def test_arc_chain_passes_through_the_resampled_points(points, spacing):
         pts = resample(points, spacing)
     except PathError:
         return  # fewer than two distinct points
-    segs = arc_chain(pts, spacing, resampled=True)
+    try:
+        segs = arc_chain(pts, spacing, resampled=True)
+    except PathError:
+        # A polyline that doubles back on itself (e.g. (0,1) -> (0,0) -> (0,1)) has no
+        # arc through the turn: refused with a PathError, never a crash. It must reverse.
+        headings = [math.atan2(b[1] - a[1], b[0] - a[0]) for a, b in zip(pts, pts[1:])]
+        assert any(abs(abs(math.remainder(h2 - h1, 2 * math.pi)) - math.pi) < 1e-3
+                   for h1, h2 in zip(headings, headings[1:])), pts
+        return
     assert math.dist(segs[0].start, pts[0]) < 1e-6
     for seg, p in zip(segs, pts[1:]):
         assert math.dist(seg.end, p) < 1e-6
