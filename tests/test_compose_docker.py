@@ -93,9 +93,17 @@ def engine() -> Iterator[de.Engine]:
         eng = de.find_engine()
     except de.EngineUnavailable as err:
         _unavailable(str(err))
+    # A SIGTERM (a CI job's timeout, a runner stopping) must still run the
+    # teardowns: down -v, and stopping the private dockerd, which runs in a
+    # session of its own and would outlive this process.
+    def on_term(signum: int, _frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, on_term)
     try:
         yield eng
     finally:
+        signal.signal(signal.SIGTERM, previous)
         eng.stop()
         assert eng.is_stopped(), "the private dockerd is still running"
 

@@ -222,6 +222,26 @@ def _engine_answers(engine: Engine, timeout: float = 10.0) -> bool:
         return False
 
 
+STALE_AFTER_S = 600.0
+
+
+def sweep_stale_roots() -> list[Path]:
+    """Remove the directories of private dockerds that are gone (a test run
+    killed before its teardown): no process names the directory, nothing is
+    mounted under it, and it is older than ten minutes. Returns what it removed."""
+    removed = []
+    for root in Path("/tmp").glob("rp-dockerd-*"):
+        try:
+            age = time.time() - root.stat().st_mtime
+        except OSError:
+            continue
+        if age < STALE_AFTER_S or processes_under(root) or mounts_under(root):
+            continue
+        shutil.rmtree(root, ignore_errors=True)
+        removed.append(root)
+    return removed
+
+
 def start_private_dockerd() -> Engine:
     if os.geteuid() != 0:
         raise EngineUnavailable("a private dockerd needs root, and DOCKER_HOST names no engine")
@@ -229,6 +249,7 @@ def start_private_dockerd() -> Engine:
     if dockerd is None:
         raise EngineUnavailable("dockerd is not installed (apt-get install docker.io)")
     _docker_exe()
+    sweep_stale_roots()
     root = Path(tempfile.mkdtemp(prefix="rp-dockerd-", dir="/tmp"))
     root.chmod(0o711)
     sock = root / "docker.sock"
