@@ -127,10 +127,9 @@ def _state(mode="manual", reachable=True, supervisor=True, alarms=()):
 ])
 def test_controls_say_why_they_are_off(state, access, expect):
     ctl = model.controls(state, access)
-    for action in ("engage", "disengage", "ack"):
+    for action in ("engage", "disengage", "ack", "nudge"):
         assert not ctl[action]["enabled"]
         assert ctl[action]["reason"].startswith(expect)
-    assert not ctl["nudge"]["enabled"] and ctl["nudge"]["reason"] == model.NUDGE_UNAVAILABLE
 
 
 def test_controls_follow_the_mode_and_the_latched_alarms():
@@ -145,6 +144,23 @@ def test_controls_follow_the_mode_and_the_latched_alarms():
     assert latched["ack"]["enabled"]
     active_only = model.controls(_state(alarms=[("GNSS_NOT_RTK_FIXED", "ACTIVE")]), logged)
     assert not active_only["ack"]["enabled"]
+    # Nudges in either mode: the supervisor's limits decide (smaller steps in auto).
+    assert manual["nudge"]["enabled"] and auto["nudge"]["enabled"] and manual["nudge_step_m"] == 0.05
+
+
+@pytest.mark.parametrize("offset, replies, alive, text", [
+    (0.05, [m.encode(m.NudgeReply(accepted=True, reason="line shifted +0.050 m", total_m=0.1))], True,
+     "nudge 5 cm left accepted: line shifted +0.050 m (line +10 cm from the plan)"),
+    (-0.05, [m.encode(m.NudgeReply(accepted=False, reason="offset -0.050 m refused in auto", total_m=0.0))], True,
+     "nudge 5 cm right refused: offset -0.050 m refused in auto (line +0 cm from the plan)"),
+    (0.0, [m.encode(m.NudgeReply(accepted=True, reason="returned to the planned line", total_m=0.0))], True,
+     "nudge: return to the plan accepted: returned to the planned line (line +0 cm from the plan)"),
+    (0.05, [], True, "nudge 5 cm left: no reply: not permitted for this session (supervisor alive, query unanswered)"),
+    (0.05, [], False, "nudge 5 cm left: no reply: no supervisor answered"),
+    (0.05, [b"garbage"], True, "nudge 5 cm left refused: unreadable reply"),
+])
+def test_nudge_outcomes_read_as_the_supervisor_replied(offset, replies, alive, text):
+    assert model.nudge_outcome(offset, replies, alive).text() == text
 
 
 def test_acknowledging_is_a_manual_request():
@@ -425,6 +441,44 @@ async def test_control_needs_a_login_and_goes_through_supervisor_engage(web_clie
         assert r.status == 200
         r = await client.post("/api/logout")
         assert r.status == 200
+    finally:
+        sup.cancel()
+
+
+async def test_nudge_buttons_are_supervisor_nudge_queries(web_client):
+    client, hub, bus, clock = web_client
+    asked: list[m.NudgeRequest] = []
+    requests = bus.queryable(KEYS.key(Signal.SUPERVISOR_NUDGE))
+
+    async def supervisor():
+        total = 0.0
+        async for req in requests:
+            ask = m.decode(req.payload, m.NudgeRequest)
+            asked.append(ask)
+            total = 0.0 if ask.action is m.NudgeAction.RETURN else total + ask.offset_m
+            req.reply(m.encode(m.NudgeReply(accepted=True, reason="ok", total_m=total)))
+
+    sup = asyncio.ensure_future(supervisor())
+    bus.liveliness_token(KEYS.health("supervisor"))
+    await _publish(bus, clock, 0.0)
+    hub.push(clock.t)
+    try:
+        r = await client.post("/api/action", json={"action": "nudge-left", "vehicle": "v1"})
+        assert r.status == 401 and asked == []  # a login first, as for engage
+        clock.t += 5.0
+        assert (await client.post("/api/login", json={"secret": "cab-password"})).status == 200
+        await _publish(bus, clock, 0.0)
+        hub.push(clock.t)
+        for action in ("nudge-left", "nudge-left", "nudge-right", "nudge-return"):
+            r = await client.post("/api/action", json={"action": action, "vehicle": "v1"})
+            assert r.status == 200 and (await r.json())["accepted"]
+        assert [(a.action, a.offset_m) for a in asked] == [
+            (m.NudgeAction.SHIFT, 0.05), (m.NudgeAction.SHIFT, 0.05), (m.NudgeAction.SHIFT, -0.05),
+            (m.NudgeAction.RETURN, 0.0)]
+        assert all(a.requester.startswith("web:password@") for a in asked)
+        doc = await r.json()
+        assert doc["text"] == "nudge: return to the plan accepted: ok (line +0 cm from the plan)"
+        assert doc["total_m"] == 0.0
     finally:
         sup.cancel()
 

@@ -215,6 +215,10 @@ def test_engage_is_refused_without_a_login_and_works_with_one(browser, stack, sh
         page.wait_for_function("!document.getElementById('disengage').disabled")
         assert engage.is_disabled()
         page.screenshot(path=str(shots / "web-auto.png"))
+        # Nudge: one step left goes to supervisor/nudge; the reply is shown.
+        page.locator("#nudge-left").click()
+        page.wait_for_function("document.getElementById('reply').textContent.startsWith('nudge 5 cm left accepted')")
+        assert [(n.action, n.offset_m) for n in stack.vehicle.nudges][-1:] == [(m.NudgeAction.SHIFT, 0.05)]
         page.locator("#disengage").click()
         page.wait_for_function("document.getElementById('mode').textContent === 'MANUAL'")
         assert stack.vehicle.requests[-1].mode is m.Mode.MANUAL

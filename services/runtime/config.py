@@ -427,6 +427,8 @@ class WebConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only
     session_ttl_s: Annotated[float, Meta(ge=60.0, le=7 * 86400.0)] = 12 * 3600.0
     engage_timeout_s: Annotated[float, Meta(gt=0.0, le=10.0)] = 2.0
     implement_width_m: Annotated[float, Meta(ge=0.0, le=60.0)] = 0.0
+    # One press of a nudge button (supervisor/nudge; the supervisor's own limits decide).
+    nudge_step_m: Annotated[float, Meta(gt=0.0, le=0.5)] = 0.05
 
     def __post_init__(self) -> None:
         for key in ("password", "token"):

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Any, Final
 
 from rowpilot.protocol import messages as m
+from rowpilot.protocol.errors import MessageDecodeError
 from rowpilot.protocol.keys import Signal
 from rowpilot.services.monitor.state import EngageOutcome, Fleet, VehicleSnapshot, quality_name
 
@@ -166,6 +167,7 @@ def vehicle_state(snap: VehicleSnapshot, now: float, outline: Outline | None = N
             "segment": nav.segment, "segment_kind": nav.segment_kind, "row": nav.row,
             "progress": _r(nav.progress, 4), "done": nav.done, "ready": nav.ready, "reason": nav.reason,
             "distance_to_turn_m": _r(nav.distance_to_turn_m, 2), "controller": nav.controller,
+            "nudge_m": _r(math.hypot(getattr(nav, "nudge_east_m", 0.0), getattr(nav, "nudge_north_m", 0.0)), 3),
             "age_s": _r(snap.age_s(Signal.NAV_STATE, now), 2), "stamp": nav.stamp},
         "speed_mps": _r(speed, 3),
         "pose": pose,
@@ -214,10 +216,44 @@ class Access:
     logged_in: bool
     denied: bool = False
     pending: str | None = None  # the action in flight
-    last: EngageOutcome | None = None
+    last: EngageOutcome | NudgeOutcome | None = None
+    nudge_step_m: float = 0.05
 
 
-NUDGE_UNAVAILABLE: Final = "nudge: the supervisor has no line-offset request yet"
+@dataclass(frozen=True)
+class NudgeOutcome:
+    """What became of one nudge (supervisor/nudge query): a shift of the active
+    line by ``offset_m`` (+ left of the direction of travel) or a return to the plan."""
+
+    offset_m: float  # 0: return to the planned line
+    replied: bool
+    accepted: bool = False
+    reason: str = ""
+    total_m: float | None = None
+    probably_denied: bool = False
+
+    def text(self) -> str:
+        what = "nudge: return to the plan" if self.offset_m == 0.0 else (
+            f"nudge {abs(self.offset_m) * 100:.0f} cm {'left' if self.offset_m > 0 else 'right'}")
+        if not self.replied:
+            why = ("not permitted for this session (supervisor alive, query unanswered)"
+                   if self.probably_denied else "no supervisor answered")
+            return f"{what}: no reply: {why}"
+        total = f" (line {self.total_m * 100:+.0f} cm from the plan)" if self.total_m is not None else ""
+        return f"{what} {'accepted' if self.accepted else 'refused'}: {self.reason}{total}"
+
+
+def nudge_outcome(offset_m: float, replies: list[bytes], supervisor_alive: bool) -> NudgeOutcome:
+    """Interpret the replies of a supervisor/nudge query (the first valid one counts)."""
+    for payload in replies:
+        try:
+            reply = m.decode(payload, m.NudgeReply, "supervisor/nudge")
+        except MessageDecodeError:
+            continue
+        return NudgeOutcome(offset_m, True, reply.accepted, reply.reason, reply.total_m)
+    if replies:
+        return NudgeOutcome(offset_m, True, False, "unreadable reply")
+    return NudgeOutcome(offset_m, False, probably_denied=supervisor_alive)
 
 
 def controls(state: dict[str, Any] | None, access: Access) -> dict[str, Any]:
@@ -245,7 +281,7 @@ def controls(state: dict[str, Any] | None, access: Access) -> dict[str, Any]:
     out: dict[str, Any] = {"logged_in": access.logged_in, "login_configured": access.login_configured,
                            "last": _outcome_json(access.last), "pending": access.pending}
     if common:
-        out.update(engage=off(common), disengage=off(common), ack=off(common))
+        out.update(engage=off(common), disengage=off(common), ack=off(common), nudge=off(common))
     else:
         assert state is not None
         auto = state["mode"] == m.Mode.AUTO.value
@@ -258,13 +294,19 @@ def controls(state: dict[str, Any] | None, access: Access) -> dict[str, Any]:
             out["ack"] = off("no latched alarm")
         else:
             out["ack"] = {"enabled": True, "reason": ""}
-    out["nudge"] = off(NUDGE_UNAVAILABLE)
+        # The supervisor's limits decide (a step, the total, less in auto): services/supervisor/nudge.py.
+        out["nudge"] = {"enabled": True, "reason": ""}
+    out["nudge_step_m"] = access.nudge_step_m
     return out
 
 
-def _outcome_json(outcome: EngageOutcome | None) -> dict[str, Any] | None:
+def _outcome_json(outcome: EngageOutcome | NudgeOutcome | None) -> dict[str, Any] | None:
     if outcome is None:
         return None
+    if isinstance(outcome, NudgeOutcome):
+        return {"requested": "nudge", "offset_m": outcome.offset_m, "replied": outcome.replied,
+                "accepted": outcome.accepted, "reason": outcome.reason, "mode": None,
+                "total_m": outcome.total_m, "text": outcome.text()}
     return {"requested": outcome.requested.value, "replied": outcome.replied, "accepted": outcome.accepted,
             "reason": outcome.reason, "mode": outcome.mode.value if outcome.mode is not None else None,
             "text": outcome.text()}
@@ -273,3 +315,7 @@ def _outcome_json(outcome: EngageOutcome | None) -> dict[str, Any] | None:
 ACTIONS: Final[dict[str, m.Mode]] = {"engage": m.Mode.AUTO, "disengage": m.Mode.MANUAL, "ack": m.Mode.MANUAL}
 """Page actions and the supervisor/engage request each makes: acknowledging
 latched alarms is a manual request (docs/design.md "Modes")."""
+
+NUDGES: Final[dict[str, float]] = {"nudge-left": 1.0, "nudge-right": -1.0, "nudge-return": 0.0}
+"""Page actions that are supervisor/nudge requests: a step (``[web] nudge_step_m``)
+left (+) or right of the direction of travel, or back to the planned line (0)."""

@@ -49,7 +49,7 @@ from rowpilot.services.monitor.main import Feed, request_mode
 from rowpilot.services.monitor.state import EngageOutcome, Fleet, MonitorParams, VehicleSnapshot
 from rowpilot.services.runtime.bus import Inbox, Overflow, ZenohBus
 from rowpilot.services.runtime.config import VehicleConfig, WebConfig, ZenohSettings
-from rowpilot.services.runtime.errors import ConfigError, TransportError
+from rowpilot.services.runtime.errors import ConfigError, ServiceError, TransportError
 from rowpilot.services.runtime.service import EXIT_CONFIG, resolve_config, setup_logging
 from rowpilot.services.web import model
 
@@ -336,7 +336,7 @@ class Hub:
                 login_configured=self.logins.configured and not self.read_only,
                 logged_in=self.logins.who(page.sid) is not None,
                 denied=ex.denied if ex else False, pending=ex.pending if ex else None,
-                last=ex.last if ex else None)
+                last=ex.last if ex else None, nudge_step_m=self.cfg.nudge_step_m)
             controls = json.dumps(model.controls(state_doc, access))
             page_info = json.dumps({"sent": page.sent, "skipped": page.skipped})
             page.offer(f'{{"type":"state","server":{json.dumps(server)},"page":{page_info},"fleet":{fleet},'
@@ -365,16 +365,32 @@ class Hub:
 
     # -- control --
 
-    async def act(self, vehicle: str, action: str, who: str, timeout_s: float) -> EngageOutcome:
-        """One supervisor/engage query for ``action`` on ``vehicle``."""
-        mode = model.ACTIONS[action]
+    async def _nudge(self, vehicle: str, offset_m: float, who: str, timeout_s: float,
+                     alive: bool) -> model.NudgeOutcome:
+        ask = (m.NudgeRequest(action=m.NudgeAction.RETURN, requester=who) if offset_m == 0.0 else
+               m.NudgeRequest(action=m.NudgeAction.SHIFT, offset_m=offset_m, requester=who))
+        assert self.bus is not None
+        try:
+            replies = await self.bus.query(KeySpace(vehicle).key(Signal.SUPERVISOR_NUDGE), m.encode(ask), timeout_s)
+        except (ServiceError, TimeoutError) as err:
+            log.warning("web: nudge query for %s failed: %s", vehicle, err)
+            replies = []
+        return model.nudge_outcome(offset_m, replies, alive)
+
+    async def act(self, vehicle: str, action: str, who: str, timeout_s: float) -> EngageOutcome | model.NudgeOutcome:
+        """One supervisor/engage query (engage, disengage, ack) or supervisor/nudge
+        query (nudge-left, nudge-right, nudge-return) for ``action`` on ``vehicle``."""
         ex = self._extras(vehicle)
         snap = self.fleet.vehicles.get(vehicle)
         alive = snap.services_alive().get(model.SUPERVISOR, False) if snap is not None else False
         assert self.bus is not None
         ex.pending = action
         try:
-            outcome = await request_mode(self.bus, vehicle, mode, timeout_s, alive, who)
+            if action in model.NUDGES:
+                outcome: EngageOutcome | model.NudgeOutcome = await self._nudge(
+                    vehicle, model.NUDGES[action] * self.cfg.nudge_step_m, who, timeout_s, alive)
+            else:
+                outcome = await request_mode(self.bus, vehicle, model.ACTIONS[action], timeout_s, alive, who)
         finally:
             ex.pending = None
         ex.last = outcome
@@ -517,7 +533,7 @@ class WebServer:
             action, vehicle = body["action"], body["vehicle"]
         except (ValueError, KeyError, TypeError):
             return web.json_response({"ok": False, "error": "expected {\"action\", \"vehicle\"}"}, status=400)
-        if action not in model.ACTIONS:
+        if action not in model.ACTIONS and action not in model.NUDGES:
             return web.json_response({"ok": False, "error": f"unknown action {action!r}"}, status=400)
         if hub.read_only:
             return web.json_response({"ok": False, "error": "this server is read-only"}, status=403)
@@ -531,9 +547,11 @@ class WebServer:
         requester = f"web:{who}@{request.remote or 'unknown'}"
         outcome = await hub.act(vehicle, action, requester, self.engage_timeout_s)
         log.info("web: %s %s by %s: %s", action, vehicle, requester, outcome.text())
+        mode = getattr(outcome, "mode", None)
         return web.json_response({"ok": True, "accepted": outcome.accepted, "replied": outcome.replied,
                                   "reason": outcome.reason, "text": outcome.text(),
-                                  "mode": outcome.mode.value if outcome.mode is not None else None})
+                                  "mode": mode.value if mode is not None else None,
+                                  "total_m": getattr(outcome, "total_m", None)})
 
     async def websocket(self, request: web.Request) -> web.StreamResponse:
         hub = self.hub

@@ -41,6 +41,8 @@ class FakeVehicle:
     services: tuple[str, ...] = ("gnss", "navigator", "steering", "bridge-can", "supervisor")
     mode: m.Mode = m.Mode.MANUAL
     requests: list[m.EngageRequest] = field(default_factory=list)
+    nudges: list[m.NudgeRequest] = field(default_factory=list)
+    line_shift_m: float = 0.0
     latched: bool = False
 
     def __post_init__(self) -> None:
@@ -57,6 +59,7 @@ class FakeVehicle:
         s = self._session
         self._tokens = [s.liveliness().declare_token(self.keys.health(name)) for name in self.services]
         self._queryable = s.declare_queryable(self.keys.key(Signal.SUPERVISOR_ENGAGE), self._on_query)
+        self._nudge_queryable = s.declare_queryable(self.keys.key(Signal.SUPERVISOR_NUDGE), self._on_nudge)
         self._pubs = {sig: s.declare_publisher(self.keys.key(sig)) for sig in (
             Signal.GNSS_FIX, Signal.NAV_STATE, Signal.NAV_PLAN, Signal.SUPERVISOR_MODE, Signal.STEER_COMMAND,
             Signal.STEER_STATUS, Signal.NAV_STEER_REQUEST, Signal.SUPERVISOR_ALARM, Signal.GNSS_HEADING)}
@@ -95,6 +98,18 @@ class FakeVehicle:
             self.mode = m.Mode.AUTO
             reply = m.EngageReply(accepted=True, reason=f"engaged by {req.requester}", mode=self.mode)
         query.reply(query.key_expr, m.encode(reply))
+
+    def _on_nudge(self, query) -> None:
+        """supervisor/nudge: every shift accepted (the real limits are the supervisor's)."""
+        try:
+            req = m.decode(query.payload.to_bytes() if query.payload is not None else b"", m.NudgeRequest)
+        except Exception:  # noqa: BLE001
+            query.reply(query.key_expr, m.encode(m.NudgeReply(accepted=False, reason="bad request")))
+            return
+        self.nudges.append(req)
+        self.line_shift_m = 0.0 if req.action is m.NudgeAction.RETURN else self.line_shift_m + req.offset_m
+        query.reply(query.key_expr, m.encode(m.NudgeReply(accepted=True, reason=f"line shifted {req.offset_m:+.3f} m",
+                                                          total_m=self.line_shift_m)))
 
     # -- publishing --
 

@@ -364,7 +364,7 @@
       Math.abs(xte) < 0.005 ? "on the line" : xte > 0 ? "left of the line · steer right" : "right of the line · steer left");
     setText($("speed"), st && st.speed_mps !== null ? `${(st.speed_mps * 3.6).toFixed(1)} km/h` : "–");
     setText($("where"), nav ? (nav.segment_kind === "row" && nav.row !== null ? `row ${nav.row}` : (nav.segment_kind || "–"))
-      + ` · seg ${nav.segment}` : "–");
+      + ` · seg ${nav.segment}` + (nav.nudge_m ? ` · shift ${(nav.nudge_m * 100).toFixed(0)} cm` : "") : "–");
     setText($("progress"), nav ? `${(nav.progress * 100).toFixed(1)} %` + (nav.done ? " done" : "") : "–");
     setText($("herr"), nav ? `${nav.heading_error_deg.toFixed(1)}°` : "–");
     setText($("nav-note"), nav && !nav.ready ? `navigator not ready: ${nav.reason}` : "");
@@ -418,7 +418,7 @@
     // Controls.
     if (ctl) {
       for (const [id, key] of [["engage", "engage"], ["disengage", "disengage"], ["ack", "ack"],
-        ["nudge-left", "nudge"], ["nudge-right", "nudge"]]) {
+        ["nudge-left", "nudge"], ["nudge-right", "nudge"], ["nudge-return", "nudge"]]) {
         const b = $(id), c = ctl[key];
         b.disabled = !c.enabled;
         b.title = c.reason || "";
@@ -426,6 +426,9 @@
       setText($("control-reason"), !ctl.engage.enabled && ctl.engage.reason !== "in auto" ? ctl.engage.reason
         : !ctl.disengage.enabled && ctl.disengage.reason !== "in manual" ? ctl.disengage.reason : "");
       if (ctl.last && !app.localReply) showReply(ctl.last);
+      const step = `${Math.round(ctl.nudge_step_m * 100)} cm`;
+      setText($("nudge-left"), `◀ ${step}`);
+      setText($("nudge-right"), `${step} ▶`);
       const ls = $("login-state");
       setText(ls, !ctl.login_configured ? "view only" : ctl.logged_in ? "logged in" : "viewing");
       ls.classList.toggle("in", ctl.logged_in);
@@ -573,6 +576,9 @@
   $("engage").addEventListener("click", () => act("engage"));
   $("disengage").addEventListener("click", () => act("disengage"));
   $("ack").addEventListener("click", () => act("ack"));
+  $("nudge-left").addEventListener("click", () => act("nudge-left"));
+  $("nudge-right").addEventListener("click", () => act("nudge-right"));
+  $("nudge-return").addEventListener("click", () => act("nudge-return"));
 
   fetch("/api/info", { credentials: "same-origin" }).then((r) => r.json()).then((info) => {
     app.info = info;
