@@ -90,7 +90,8 @@ async def run(args: argparse.Namespace) -> dict:
     proc = subprocess.Popen([sys.executable, "-m", "rowpilot", "gnss", "--vehicle", KEYS.vehicle, "--port", path,
                              "--connect", endpoint, "--log-level", "WARNING"], start_new_session=True)
     try:
-        fixes = bus.subscribe(KEYS.key(Signal.GNSS_FIX), maxsize=100_000)
+        # rate_hz=None: the throughput phase floods gnss/fix on purpose (no edge rate limit here)
+        fixes = bus.subscribe(KEYS.key(Signal.GNSS_FIX), maxsize=100_000, rate_hz=None)
         emu = GnssEmulator(GnssEmulatorParams(), LocalFrame(*ORIGIN), np.random.default_rng(2))
         t = time.time()
         while True:  # until the service is reading and publishing
