@@ -2,8 +2,9 @@
 simulator and every service as processes) watched and operated from chromium.
 
 The page shows the plan and the moving vehicle, turns AUTO when the demo
-engages, and a logged-in DISENGAGE goes to the real supervisor, which grants it
-(the demo then engages again and completes the mission). Complements
+engages; logged in, a nudge goes to the real supervisor (accepted, and the
+navigator's shift shows), and DISENGAGE too, which it grants (the demo then
+engages again and completes the mission). Complements
 tests/test_web_browser.py, whose synthetic vehicle gives deterministic figures.
 """
 
@@ -78,6 +79,13 @@ def test_demo_web_serves_the_mission_and_takes_a_logged_in_disengage(tmp_path, t
             page.fill("#secret", token)
             page.click("#login")
             page.wait_for_function("!document.getElementById('disengage').disabled", timeout=10000)
+            # A nudge in auto: the real supervisor checks it (5 cm is within its step in auto)
+            # and the navigator shifts the line.
+            page.click("#nudge-left")
+            page.wait_for_function("document.getElementById('reply').textContent.startsWith('nudge 5 cm left accepted')",
+                                   timeout=10000)
+            page.wait_for_function("document.getElementById('where').textContent.includes('shift 5 cm')",
+                                   timeout=10000)
             page.click("#disengage")
             page.wait_for_function("document.getElementById('reply').textContent.startsWith('disengage accepted')",
                                    timeout=10000)
