@@ -84,6 +84,8 @@ OWNERS: dict[Signal, frozenset[str]] = {
     Signal.SUPERVISOR_ALARM: frozenset({"supervisor"}),
     Signal.SUPERVISOR_EVENTS: frozenset({"supervisor"}),
     Signal.SUPERVISOR_ENGAGE: frozenset(),
+    Signal.SUPERVISOR_NUDGE: frozenset(),  # a queryable, like engage
+    Signal.SUPERVISOR_LINE_SHIFT: frozenset({"supervisor"}),
     Signal.SIM_TRUTH: frozenset({"sim"}),
     Signal.SIM_DEVICES: frozenset({"sim"}),
     Signal.SIM_CONTROL: frozenset({"sim"}),
@@ -448,6 +450,14 @@ def test_commands_and_grants_only_from_their_owner(router, sessions):
         assert got == wanted, (service, got)
         for p in publishers:
             p.undeclare()
+
+
+def test_nudge_query_answered_from_the_laptop(router, sessions):
+    """The laptop's other question (docs/planning.md, "Nudge and return"), served by the supervisor alone."""
+    nudge = KEYS.key(Signal.SUPERVISOR_NUDGE)
+    Receiver(open_session(sessions, service_doc(router, "supervisor")), queryables=(nudge,))
+    laptop = open_session(sessions, laptop_doc(router))
+    assert ask_until_answered(laptop, nudge, m.encode(m.NudgeRequest(offset_m=0.05, requester="laptop")))
 
 
 def test_only_the_supervisor_serves_engage_and_no_service_queries(router, sessions):

@@ -485,6 +485,7 @@ OWNED_KEYS = {
     "rowpilot/v/supervisor/mode": {"supervisor"},
     "rowpilot/v/supervisor/alarm": {"supervisor"},
     "rowpilot/v/supervisor/events": {"supervisor"},
+    "rowpilot/v/supervisor/line_shift": {"supervisor"},
     "rowpilot/v/steer/command": {"steering"},
     "rowpilot/v/steer/status": {"bridge-can", "bridge-serial"},
     "rowpilot/v/nav/steer_request": {"navigator"},
@@ -588,8 +589,9 @@ def test_acl_owned_keys_tokens_and_queryables():
         else:
             assert tokens == [f"rowpilot/*/health/{user}"], user
             assert f"rowpilot/*/diag/{user}" in _allowed_keys(rules, "put"), user
-        assert queryables == (["rowpilot/*/supervisor/engage"] if user == "supervisor" else []), user
-        assert queries == (["rowpilot/*/supervisor/engage"] if user == "monitor" else []), user
+        asked = ["rowpilot/*/supervisor/engage", "rowpilot/*/supervisor/nudge"]
+        assert queryables == (asked if user == "supervisor" else []), user
+        assert queries == (asked if user == "monitor" else []), user
         for other in IPC_USERS - {user}:
             assert not any(keyexpr_intersects(k, f"rowpilot/v/diag/{other}") for k in _allowed_keys(rules, "put"))
     assert [r["id"] for r in by_subject["router"]] == ["ipc-read", "ipc-receive"]
