@@ -48,7 +48,8 @@ GROUPS: dict[str, tuple[str, ...]] = {
 # The rowpilot commands that run on the vehicle computer (rowpilot up launches them).
 VEHICLE_COMMANDS = ("router", "gnss", "compass", "navigator", "steering", "bridge-can", "bridge-serial", "supervisor",
                     "up")
-TEST_LOCAL = {"conftest", "support"}  # tests/ modules, not distributions
+# tests/ modules, not distributions: conftest, the support package and the test modules themselves.
+TEST_LOCAL = {"conftest", "support"} | {f.stem for f in (Path(__file__).parent).glob("test_*.py")}
 
 
 def _norm(name: str) -> str:
